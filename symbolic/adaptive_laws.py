@@ -1,0 +1,50 @@
+"""Adaptive laws (30), (31), (41)-(43), (45), re-derived from V_2.
+
+With S = tau_pd' + F_2_hat + r_p and tau_pe_tilde of (37):
+
+    W_1_hat'  = Gamma*Theta*tau_pe - k_p1*Gamma*|tau_pe|*W_1_hat       (41) sign corrected
+    mu_hat'   = Proj(mu_hat,  eta*tau_pe*S)                            (42) re-derived
+    K_a_hat'  = Proj(K_a_hat, gamma*mu_hat*tau_pe*S)                   (43) re-derived
+    theta_p_hat' = Proj(theta_p_hat, beta*Y*r_p)                       (45)
+
+(41): the printed "+k_p1|tau|W" makes the weights grow whenever tau_pe != 0;
+the e-modification sign is minus (paper-notes point 2).
+(42)-(43): in V_2' the (1 - mu_hat*K_a_hat)*tau_pe*S term of (40) and
+-(1/eta)(1 - mu_hat*K_a)*mu_hat' leave mu_hat*(K_a - K_a_hat)*tau_pe*S, which
+-(1/gamma)*K_a_tilde*K_a_hat' cancels with the law above. The printed extra
+"+ v'*tau_pe" in (43) stands in for the unmeasured e_2 and is not derivable;
+it is not implemented (the e_2 gap, paper-notes point 8, docs/verification.md).
+"""
+import casadi as ca
+
+from .projection import proj_rate
+
+
+def S_signal(tau_pd_dot, F2_hat, r_p):
+    """S = tau_pd' + F_2_hat + r_p, the bracket shared by (39), (42), (43)."""
+    return tau_pd_dot + F2_hat + r_p
+
+
+def W_hat_rate(Theta, W_hat, tau_pe, Gamma, k_p1):
+    """(41) with the e-modification sign; Gamma = Gamma*I."""
+    return Gamma * (Theta * tau_pe - k_p1 * ca.fabs(tau_pe) * W_hat)
+
+
+def mu_hat_raw_rate(tau_pe, S, eta):
+    """Unprojected rate of (42)."""
+    return eta * tau_pe * S
+
+
+def K_a_hat_raw_rate(tau_pe, S, mu_hat, gamma):
+    """Unprojected rate of (43)."""
+    return gamma * mu_hat * tau_pe * S
+
+
+def theta_p_hat_raw_rate(Y, r_p, beta):
+    """Unprojected rate of (45)."""
+    return beta * Y * r_p
+
+
+def projected(theta, rho, lo, hi):
+    """Continuous-time projected rate (32)/(45)."""
+    return proj_rate(theta, rho, lo, hi)

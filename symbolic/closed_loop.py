@@ -1,0 +1,177 @@
+"""Closed loops assembled from the block functions (never re-typed).
+
+Three assemblies share the blocks of plant, hysteresis, tracking, network,
+controller, compensator, observer and adaptive_laws:
+
+continuous_rhs
+    Plant (18) + Duhem (1) + every controller state, for the reproduction.
+    tau_pd' is evaluated exactly from the closed-loop state (y'' from the
+    plant, y_d''' from the reference). For the compensator and the observer
+    this equals the implementable form v = mu_hat*tau_pd + xi (the tau_pd'
+    term integrates exactly); only the mu_hat and K_a_hat laws use tau_pd'
+    itself, which the firmware realises as an increment (below).
+    No amplifier limits: this is the paper's ideal loop.
+
+controller_step (the firmware)
+    One sample at Ts from measurements (y, y') and reference (y_d, y_d',
+    y_d''). tau_pd' * Ts is replaced by the increment Delta tau_pd =
+    tau_pd[k] - tau_pd[k-1]: the compensator integrates v exactly as
+    v[k+1] = v[k] + mu_hat*(Ts*(k_b*tau_pe + F_2_hat + r_p) + Delta tau_pd),
+    so no 1/Ts-amplified difference enters the command, and the mu_hat /
+    K_a_hat laws take Stieltjes increments tau_pe*Delta tau_pd. On the first
+    sample (primed = 0) Delta tau_pd = 0: tau_pd of the "previous sample"
+    equals tau_pd(0), the consistent initial state.
+    Observer and adaptive states: explicit Euler over Ts, with the projection
+    step (Euler then clip). Amplifier limits: v[k+1] is clipped to
+    [v_min, v_max] and to |v[k+1] - v[k]| <= dv_max*Ts. Anti-windup: when the
+    command saturates, the compensator adaptation (W_1_hat, mu_hat, K_a_hat)
+    is frozen for that sample, and the observer is driven by the applied
+    rate (v[k+1] - v[k])/Ts, i.e. by what the actuator really received.
+
+plant_step
+    The plant + Duhem over one sample under a ramp of v from v[k] to v[k+1]
+    (zero-order hold on v'): tau_pr is exact (explicit solution, hysteresis
+    module), y and y' are integrated by RK4 with a fixed number of substeps.
+"""
+import casadi as ca
+
+from . import adaptive_laws as laws
+from . import compensator, controller, hysteresis, network, observer, plant, tracking
+from .projection import clip, proj_step
+
+
+def _hyst_args(P):
+    return (P["alpha"], P["v_s"], P["f_in"], P["f_out"], P["g_in"], P["g_out"])
+
+
+def _controller_core(C, X, y, y_dot, y_d, y_d_dot, y_d_ddot):
+    """Shared front half: errors, regressor, tau_pd, tau_pe (19)-(22), (37), (44)."""
+    e_p, e_p_dot, r_p = tracking.tracking_errors(y, y_dot, y_d, y_d_dot, C["lambda_p"])
+    Y = tracking.regressor(y, y_d_dot, y_d_ddot, e_p, e_p_dot, C["lambda_p"])
+    t_pd = controller.tau_pd(r_p, Y, X["theta_p_hat"], C["k_pd"])
+    t_pe = compensator.tau_pe_tilde(t_pd, X["tau_hat"])
+    return dict(e_p=e_p, e_p_dot=e_p_dot, r_p=r_p, Y=Y, tau_pd=t_pd, tau_pe=t_pe)
+
+
+def _network(C, X, V_2, n_jump, tau_pd, v_dot_nn):
+    """Theta and F_2_hat (27) at h = [tau_pd, tau_p0, v, v'_nn]."""
+    h = ca.vertcat(tau_pd, C["tau_p0"], X["v"], v_dot_nn)
+    Theta = network.basis(h, C["v_s"], V_2, n_jump, C["jump_shape"])
+    return Theta, network.F2_hat(X["W_hat"], Theta)
+
+
+def continuous_rhs(C, P, X, XP, ref, V_2, n_jump):
+    """d/dt of (plant state XP, controller state X); returns (dXP, dX, signals)."""
+    y, y_dot, tau_pr = XP["y"], XP["y_dot"], XP["tau_pr"]
+    y_d, y_d_dot, y_d_ddot, y_d_dddot = (ref[i] for i in range(4))
+    y_ddot = plant.plant_acceleration(y, y_dot, tau_pr, P["m"], P["b"], P["k"], P["c"])
+    s = _controller_core(C, X, y, y_dot, y_d, y_d_dot, y_d_ddot)
+    e_p_ddot = y_d_ddot - y_ddot
+    r_p_dot = e_p_ddot + C["lambda_p"] * s["e_p_dot"]
+    Y_dot = tracking.regressor_rate(y_dot, y_d_ddot, y_d_dddot, s["e_p_dot"], e_p_ddot, C["lambda_p"])
+    theta_dot = laws.projected(X["theta_p_hat"], laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]),
+                               C["theta_p_min"], C["theta_p_max"])
+    t_pd_dot = controller.tau_pd_rate(r_p_dot, s["Y"], Y_dot, X["theta_p_hat"], theta_dot, C["k_pd"])
+    v_dot_nn = compensator.v_dot_before_network(X["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, s["r_p"])
+    Theta, F2 = _network(C, X, V_2, n_jump, s["tau_pd"], v_dot_nn)
+    v_dot = compensator.v_dot(X["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, F2, s["r_p"])
+    tau_dot = hysteresis.duhem_rate(X["v"], v_dot, tau_pr, *_hyst_args(P))
+    y_hat_dot, tau_hat_dot = observer.observer_rates(y, y_dot, X["y_hat"], X["tau_hat"], v_dot,
+                                                     X["K_a_hat"], F2, C["L1"], C["L2"], C["K_pr"])
+    S = laws.S_signal(t_pd_dot, F2, s["r_p"])
+    dX = dict(
+        y_hat=y_hat_dot, tau_hat=tau_hat_dot, theta_p_hat=theta_dot,
+        W_hat=laws.W_hat_rate(Theta, X["W_hat"], s["tau_pe"], C["Gamma"], C["k_p1"]),
+        mu_hat=laws.projected(X["mu_hat"], laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]),
+                              C["mu_min"], C["mu_max"]),
+        K_a_hat=laws.projected(X["K_a_hat"], laws.K_a_hat_raw_rate(s["tau_pe"], S, X["mu_hat"], C["gamma"]),
+                               C["K_a_hat_min"], C["K_a_hat_max"]),
+        v=v_dot)
+    dXP = dict(y=y_dot, y_dot=y_ddot, tau_pr=tau_dot)
+    sig = dict(s, tau_pd_dot=t_pd_dot, v_dot=v_dot, F2_hat=F2, Theta=Theta, S=S,
+               e_2=tau_pr - X["tau_hat"], e_1=y - X["y_hat"])
+    return dXP, dX, sig
+
+
+def baseline_rhs(C, P, XB, ref):
+    """'Without compensator' loop: the same (44)-(45) driving v = tau_pd directly.
+
+    No observer, no network, no compensator; tau_pd' (hence v') from the plant
+    state as in continuous_rhs. States: plant (y, y', tau_pr) and theta_p_hat.
+    """
+    y, y_dot, tau_pr = XB["y"], XB["y_dot"], XB["tau_pr"]
+    y_d, y_d_dot, y_d_ddot, y_d_dddot = (ref[i] for i in range(4))
+    y_ddot = plant.plant_acceleration(y, y_dot, tau_pr, P["m"], P["b"], P["k"], P["c"])
+    e_p, e_p_dot, r_p = tracking.tracking_errors(y, y_dot, y_d, y_d_dot, C["lambda_p"])
+    Y = tracking.regressor(y, y_d_dot, y_d_ddot, e_p, e_p_dot, C["lambda_p"])
+    e_p_ddot = y_d_ddot - y_ddot
+    Y_dot = tracking.regressor_rate(y_dot, y_d_ddot, y_d_dddot, e_p_dot, e_p_ddot, C["lambda_p"])
+    theta_dot = laws.projected(XB["theta_p_hat"], laws.theta_p_hat_raw_rate(Y, r_p, C["beta"]),
+                               C["theta_p_min"], C["theta_p_max"])
+    v = controller.tau_pd(r_p, Y, XB["theta_p_hat"], C["k_pd"])
+    v_dot = controller.tau_pd_rate(e_p_ddot + C["lambda_p"] * e_p_dot, Y, Y_dot,
+                                   XB["theta_p_hat"], theta_dot, C["k_pd"])
+    tau_dot = hysteresis.duhem_rate(v, v_dot, tau_pr, *_hyst_args(P))
+    dXB = dict(y=y_dot, y_dot=y_ddot, tau_pr=tau_dot, theta_p_hat=theta_dot)
+    return dXB, dict(e_p=e_p, r_p=r_p, v=v, v_dot=v_dot, tau_pd=v)
+
+
+def controller_step(C, X, meas, ref, V_2, n_jump):
+    """One firmware sample: returns (X_next dict, signals dict incl. v command)."""
+    Ts = C["Ts"]
+    y, y_dot = meas[0], meas[1]
+    s = _controller_core(C, X, y, y_dot, ref[0], ref[1], ref[2])
+    d_tau_pd = ca.if_else(X["primed"] > 0.5, s["tau_pd"] - X["tau_pd_prev"], 0)
+    t_pd_dot = d_tau_pd / Ts
+    v_dot_nn = compensator.v_dot_before_network(X["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, s["r_p"])
+    Theta, F2 = _network(C, X, V_2, n_jump, s["tau_pd"], v_dot_nn)
+    # (39) integrated over the sample with the tau_pd' term as an exact increment.
+    dv_cmd = X["mu_hat"] * (Ts * (C["k_b"] * s["tau_pe"] + F2 + s["r_p"]) + d_tau_pd)
+    v_free = X["v"] + dv_cmd
+    upper = ca.fmin(C["v_max"], X["v"] + C["dv_max"] * Ts)
+    lower = ca.fmax(C["v_min"], X["v"] - C["dv_max"] * Ts)
+    v_next = clip(v_free, lower, upper)
+    saturated = ca.logic_or(v_free > upper, v_free < lower)
+    adapt = ca.if_else(saturated, 0, 1)
+    v_dot_applied = (v_next - X["v"]) / Ts
+    y_hat_dot, tau_hat_dot = observer.observer_rates(y, y_dot, X["y_hat"], X["tau_hat"], v_dot_applied,
+                                                     X["K_a_hat"], F2, C["L1"], C["L2"], C["K_pr"])
+    S = laws.S_signal(t_pd_dot, F2, s["r_p"])
+    Xn = dict(
+        y_hat=X["y_hat"] + Ts * y_hat_dot,
+        tau_hat=X["tau_hat"] + Ts * tau_hat_dot,
+        theta_p_hat=proj_step(X["theta_p_hat"], laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]),
+                              Ts, C["theta_p_min"], C["theta_p_max"]),
+        W_hat=X["W_hat"] + adapt * Ts * laws.W_hat_rate(Theta, X["W_hat"], s["tau_pe"], C["Gamma"], C["k_p1"]),
+        mu_hat=proj_step(X["mu_hat"], adapt * laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]),
+                         Ts, C["mu_min"], C["mu_max"]),
+        K_a_hat=proj_step(X["K_a_hat"], adapt * laws.K_a_hat_raw_rate(s["tau_pe"], S, X["mu_hat"], C["gamma"]),
+                          Ts, C["K_a_hat_min"], C["K_a_hat_max"]),
+        v=v_next,
+        tau_pd_prev=s["tau_pd"],
+        primed=ca.SX(1),
+    )
+    sig = dict(s, v=v_next, v_dot=v_dot_applied, F2_hat=F2, saturated=saturated, Theta=Theta)
+    return Xn, sig
+
+
+def plant_step(P, XP, v0, v1, Ts, substeps):
+    """Plant + Duhem over one sample, v ramping from v0 to v1 (ZOH on v')."""
+    h = Ts / substeps
+    hargs = _hyst_args(P)
+
+    def tau_at(t):  # exact Duhem output along the ramp
+        return hysteresis.duhem_ramp(XP["tau_pr"], v0, v0 + (v1 - v0) * (t / Ts), *hargs)
+
+    def f(t, z):
+        return ca.vertcat(z[1], plant.plant_acceleration(z[0], z[1], tau_at(t), P["m"], P["b"], P["k"], P["c"]))
+
+    z = ca.vertcat(XP["y"], XP["y_dot"])
+    for i in range(substeps):
+        t = i * h
+        k1 = f(t, z)
+        k2 = f(t + h / 2, z + h / 2 * k1)
+        k3 = f(t + h / 2, z + h / 2 * k2)
+        k4 = f(t + h, z + h * k3)
+        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return dict(y=z[0], y_dot=z[1], tau_pr=hysteresis.duhem_ramp(XP["tau_pr"], v0, v1, *hargs))

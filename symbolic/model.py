@@ -1,0 +1,225 @@
+"""build_model(cfg): every block and both closed loops as named casadi.Functions.
+
+Parameters are symbolic inputs (``p_ctrl``, ``p_plant``), so one generated
+artifact serves any gains; the sizes (n_sigmoid, n_jump, substeps) are
+structural and fixed at build time.
+"""
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from . import adaptive_laws as laws
+from . import closed_loop, compensator, controller, hysteresis, network, observer, plant, tracking
+from .layout import Layout
+from .projection import proj_rate, proj_step
+from .reference import reference
+
+
+def controller_param_layout(n_sigmoid):
+    L = Layout("p_ctrl")
+    for name in ("lambda_p", "k_pd", "k_b", "eta", "gamma", "beta", "K_pr", "L1", "L2", "Gamma", "k_p1"):
+        L.add(name)
+    L.add("theta_p_min", 3).add("theta_p_max", 3)
+    for name in ("mu_min", "mu_max", "K_a_hat_min", "K_a_hat_max", "v_s", "tau_p0", "jump_shape",
+                 "Ts", "v_min", "v_max", "dv_max"):
+        L.add(name)
+    L.add("V_2", (network.N_INPUTS + 1) * n_sigmoid)
+    return L
+
+
+def plant_param_layout():
+    L = Layout("p_plant")
+    for name in ("m", "b", "k", "c", "alpha", "v_s", "f_in", "f_out", "g_in", "g_out"):
+        L.add(name)
+    return L
+
+
+def controller_state_layout(n_theta, discrete):
+    L = Layout("x_ctrl" if discrete else "x_ctrl_ct")
+    L.add("y_hat").add("tau_hat").add("theta_p_hat", 3).add("W_hat", n_theta)
+    L.add("mu_hat").add("K_a_hat").add("v")
+    if discrete:
+        L.add("tau_pd_prev").add("primed")
+    return L
+
+
+def plant_state_layout():
+    return Layout("x_plant").add("y").add("y_dot").add("tau_pr")
+
+
+def baseline_state_layout():
+    return Layout("x_base").add("y").add("y_dot").add("tau_pr").add("theta_p_hat", 3)
+
+
+@dataclass
+class Model:
+    cfg: dict
+    functions: dict
+    layouts: dict
+    p_ctrl: np.ndarray
+    p_plant: np.ndarray
+    V_2: np.ndarray
+    n_theta: int
+
+    def x0(self, name):
+        """Initial state vector for layout *name* from the config [initial] table."""
+        ini, L = self.cfg["initial"], self.layouts[name]
+        vals = dict(y_hat=ini["y_hat"], tau_hat=ini["tau_hat"], theta_p_hat=ini["theta_p_hat"],
+                    W_hat=np.full(self.n_theta, ini["W_hat"]), mu_hat=ini["mu_hat"],
+                    K_a_hat=ini["K_a_hat"], v=ini["v"], tau_pd_prev=0.0, primed=0.0,
+                    y=ini["y"], y_dot=ini["y_dot"], tau_pr=ini["tau_pr"])
+        return L.pack({k: vals[k] for k, _ in L.fields})
+
+
+def _controller_params(cfg, V_2):
+    g, bnd, hy, net, tgt = cfg["gains"], cfg["bounds"], cfg["hysteresis"], cfg["network"], cfg["target"]
+    vals = {k: g[k] for k in ("lambda_p", "k_pd", "k_b", "eta", "gamma", "beta", "K_pr", "L1", "L2",
+                              "Gamma", "k_p1")}
+    vals.update(theta_p_min=bnd["theta_p_min"], theta_p_max=bnd["theta_p_max"],
+                mu_min=bnd["a_min"] / bnd["a_max"], mu_max=1.0,
+                K_a_hat_min=bnd["K_a_hat_min"], K_a_hat_max=bnd["K_a_hat_max"],
+                v_s=hy["v_s"], tau_p0=cfg["initial"]["tau_hat"], jump_shape=net["jump_shape"],
+                Ts=tgt["sample_period"], v_min=tgt["v_min"], v_max=tgt["v_max"], dv_max=tgt["dv_max"],
+                V_2=V_2.ravel(order="F"))
+    return vals
+
+
+def _plant_params(cfg):
+    pl, hy = cfg["plant"], cfg["hysteresis"]
+    f_in, f_out, g_in, g_out = hysteresis.shape_params(hy["model"], hy)
+    return dict(m=pl["m"], b=pl["b"], k=pl["k"], c=pl["c"], alpha=hy["alpha"], v_s=hy["v_s"],
+                f_in=f_in, f_out=f_out, g_in=g_in, g_out=g_out)
+
+
+def _V2_matrix(Cs, n_sigmoid):
+    return ca.reshape(Cs["V_2"], network.N_INPUTS + 1, n_sigmoid)
+
+
+def _dict_vec(layout, d):
+    return ca.vertcat(*[d[k] for k, _ in layout.fields])
+
+
+def _block_functions(n_sigmoid, n_jump, n_theta):
+    """Each block of the paper on its own, with named inputs and outputs."""
+    S = ca.SX.sym
+    F = {}
+    y, yd, tau, m, b, k, c = (S(n) for n in ("y", "y_dot", "tau_pr", "m", "b", "k", "c"))
+    F["plant"] = ca.Function("plant", [y, yd, tau, m, b, k, c],
+                             [plant.plant_acceleration(y, yd, tau, m, b, k, c), plant.theta_p_true(m, b, k, c)],
+                             ["y", "y_dot", "tau_pr", "m", "b", "k", "c"], ["y_ddot", "theta_p"])
+    v, vdot, v0, v1, t0 = S("v"), S("v_dot"), S("v0"), S("v1"), S("tau0")
+    hp = [S(n) for n in ("alpha", "v_s", "f_in", "f_out", "g_in", "g_out")]
+    hn = ["alpha", "v_s", "f_in", "f_out", "g_in", "g_out"]
+    F["duhem_rate"] = ca.Function("duhem_rate", [v, vdot, tau] + hp,
+                                  [hysteresis.duhem_rate(v, vdot, tau, *hp)],
+                                  ["v", "v_dot", "tau_pr"] + hn, ["tau_pr_dot"])
+    F["duhem_fg"] = ca.Function("duhem_fg", [v] + hp,
+                                [hysteresis.f_duhem(v, hp[1], hp[2], hp[3]), hysteresis.g_duhem(v, hp[1], hp[4], hp[5])],
+                                ["v"] + hn, ["f", "g"])
+    F["duhem_ramp"] = ca.Function("duhem_ramp", [t0, v0, v1] + hp, [hysteresis.duhem_ramp(t0, v0, v1, *hp)],
+                                  ["tau0", "v0", "v1"] + hn, ["tau1"])
+    y_d, y_d_dot, y_d_ddot, lam = S("y_d"), S("y_d_dot"), S("y_d_ddot"), S("lambda_p")
+    e_p, e_p_dot, r_p = tracking.tracking_errors(y, yd, y_d, y_d_dot, lam)
+    F["tracking"] = ca.Function("tracking", [y, yd, y_d, y_d_dot, y_d_ddot, lam],
+                                [e_p, e_p_dot, r_p, tracking.regressor(y, y_d_dot, y_d_ddot, e_p, e_p_dot, lam)],
+                                ["y", "y_dot", "y_d", "y_d_dot", "y_d_ddot", "lambda_p"],
+                                ["e_p", "e_p_dot", "r_p", "Y"])
+    h, V_2, vs, shape, W = S("h", network.N_INPUTS), S("V_2", network.N_INPUTS + 1, n_sigmoid), S("v_s"), \
+        S("jump_shape"), S("W_hat", n_theta)
+    Theta = network.basis(h, vs, V_2, n_jump, shape)
+    F["network"] = ca.Function("network", [h, vs, V_2, shape, W], [Theta, network.F2_hat(W, Theta)],
+                               ["h", "v_s", "V_2", "jump_shape", "W_hat"], ["Theta", "F2_hat"])
+    th, rho, lo, hi, dt = S("theta"), S("rho"), S("lo"), S("hi"), S("dt")
+    F["projection"] = ca.Function("projection", [th, rho, lo, hi, dt],
+                                  [proj_rate(th, rho, lo, hi), proj_step(th, rho, dt, lo, hi)],
+                                  ["theta", "rho", "lo", "hi", "dt"], ["rate", "step"])
+    Y, thp, kpd = S("Y", 3), S("theta_p_hat", 3), S("k_pd")
+    rp = S("r_p")
+    F["controller"] = ca.Function("controller", [rp, Y, thp, kpd], [controller.tau_pd(rp, Y, thp, kpd)],
+                                  ["r_p", "Y", "theta_p_hat", "k_pd"], ["tau_pd"])
+    mu, kb, tpd, that, tpd_dot, F2 = S("mu_hat"), S("k_b"), S("tau_pd"), S("tau_hat_pr"), S("tau_pd_dot"), S("F2_hat")
+    tpe = compensator.tau_pe_tilde(tpd, that)
+    F["compensator"] = ca.Function("compensator", [mu, kb, tpd, that, tpd_dot, F2, rp],
+                                   [compensator.v_dot(mu, kb, tpe, tpd_dot, F2, rp), tpe],
+                                   ["mu_hat", "k_b", "tau_pd", "tau_hat_pr", "tau_pd_dot", "F2_hat", "r_p"],
+                                   ["v_dot", "tau_pe_tilde"])
+    yh, Kah, L1, L2, Kpr = S("y_hat"), S("K_a_hat"), S("L1"), S("L2"), S("K_pr")
+    F["observer"] = ca.Function("observer", [y, yd, yh, that, vdot, Kah, F2, L1, L2, Kpr],
+                                list(observer.observer_rates(y, yd, yh, that, vdot, Kah, F2, L1, L2, Kpr)),
+                                ["y", "y_dot", "y_hat", "tau_hat_pr", "v_dot", "K_a_hat", "F2_hat", "L1", "L2", "K_pr"],
+                                ["y_hat_dot", "tau_hat_pr_dot"])
+    Th, tpe_s, Gam, kp1, eta, gam, beta = S("Theta", n_theta), S("tau_pe"), S("Gamma"), S("k_p1"), S("eta"), \
+        S("gamma"), S("beta")
+    Ssig = laws.S_signal(tpd_dot, F2, rp)
+    F["adaptive_laws"] = ca.Function(
+        "adaptive_laws", [Th, W, tpe_s, tpd_dot, F2, rp, mu, Y, Gam, kp1, eta, gam, beta],
+        [laws.W_hat_rate(Th, W, tpe_s, Gam, kp1), laws.mu_hat_raw_rate(tpe_s, Ssig, eta),
+         laws.K_a_hat_raw_rate(tpe_s, Ssig, mu, gam), laws.theta_p_hat_raw_rate(Y, rp, beta)],
+        ["Theta", "W_hat", "tau_pe", "tau_pd_dot", "F2_hat", "r_p", "mu_hat", "Y", "Gamma", "k_p1", "eta",
+         "gamma", "beta"],
+        ["W_hat_dot", "mu_hat_rate", "K_a_hat_rate", "theta_p_hat_rate"])
+    return F
+
+
+def build_model(cfg):
+    """All blocks and loops for a validated config (see piezoctl.config)."""
+    net, sim = cfg["network"], cfg["simulation"]
+    n_sig, n_jump = int(net["n_sigmoid"]), int(net["n_jump"])
+    n_theta = network.n_basis(n_sig, n_jump)
+    V_2 = network.sigmoid_weights(n_sig, int(net["seed"]), net["sigmoid_weight_scale"])
+
+    LC, LP = controller_param_layout(n_sig), plant_param_layout()
+    LXd, LXc = controller_state_layout(n_theta, True), controller_state_layout(n_theta, False)
+    LXP, LXB = plant_state_layout(), baseline_state_layout()
+    layouts = dict(p_ctrl=LC, p_plant=LP, x_ctrl=LXd, x_ctrl_ct=LXc, x_plant=LXP, x_base=LXB)
+
+    F = _block_functions(n_sig, n_jump, n_theta)
+    pc, C = LC.sym()
+    pp, P = LP.sym()
+    V2s = _V2_matrix(C, n_sig)
+
+    # continuous closed loop: x = [x_plant; x_ctrl_ct]
+    xp, XP = LXP.sym()
+    xc, XC = LXc.sym()
+    ref4 = ca.SX.sym("ref", 4)
+    dXP, dXC, sig = closed_loop.continuous_rhs(C, P, XC, XP, ref4, V2s, n_jump)
+    x_cl = ca.vertcat(xp, xc)
+    F["closed_loop_ct"] = ca.Function(
+        "closed_loop_ct", [x_cl, ref4, pc, pp], [ca.vertcat(_dict_vec(LXP, dXP), _dict_vec(LXc, dXC))],
+        ["x", "ref", "p_ctrl", "p_plant"], ["x_dot"])
+    outs = ["tau_pd", "tau_pd_dot", "v_dot", "F2_hat", "e_p", "r_p", "tau_pe", "e_2", "e_1", "S"]
+    F["closed_loop_ct_signals"] = ca.Function(
+        "closed_loop_ct_signals", [x_cl, ref4, pc, pp], [sig[k] for k in outs],
+        ["x", "ref", "p_ctrl", "p_plant"], outs)
+
+    xb, XB = LXB.sym()
+    dXB, bsig = closed_loop.baseline_rhs(C, P, XB, ref4)
+    F["baseline_ct"] = ca.Function("baseline_ct", [xb, ref4, pc, pp], [_dict_vec(LXB, dXB)],
+                                   ["x", "ref", "p_ctrl", "p_plant"], ["x_dot"])
+    F["baseline_ct_signals"] = ca.Function("baseline_ct_signals", [xb, ref4, pc, pp],
+                                           [bsig["v"], bsig["v_dot"], bsig["e_p"]],
+                                           ["x", "ref", "p_ctrl", "p_plant"], ["v", "v_dot", "e_p"])
+
+    # discrete controller step (the firmware) and plant step
+    xd, XD = LXd.sym()
+    meas, ref3 = ca.SX.sym("meas", 2), ca.SX.sym("ref", 3)
+    XDn, dsig = closed_loop.controller_step(C, XD, meas, ref3, V2s, n_jump)
+    F["controller_step"] = ca.Function(
+        "piezo_ctrl_step", [xd, meas, ref3, pc],
+        [_dict_vec(LXd, XDn), dsig["v"], dsig["tau_pd"], dsig["saturated"]],
+        ["x", "meas", "ref", "p_ctrl"], ["x_next", "v", "tau_pd", "saturated"])
+    xp2, XP2 = LXP.sym()
+    v0, v1 = ca.SX.sym("v0"), ca.SX.sym("v1")
+    Ts = ca.SX.sym("Ts")
+    XPn = closed_loop.plant_step(P, XP2, v0, v1, Ts, int(sim["substeps"]))
+    F["plant_step"] = ca.Function("piezo_plant_step", [xp2, v0, v1, Ts, pp], [_dict_vec(LXP, XPn)],
+                                  ["x", "v0", "v1", "Ts", "p_plant"], ["x_next"])
+    t = ca.SX.sym("t")
+    A, fr = ca.SX.sym("amplitude"), ca.SX.sym("frequency_hz")
+    F["reference"] = ca.Function("reference", [t, A, fr], [reference(t, A, fr)],
+                                 ["t", "amplitude", "frequency_hz"], ["ref"])
+
+    return Model(cfg=cfg, functions=F, layouts=layouts,
+                 p_ctrl=LC.pack(_controller_params(cfg, V_2)), p_plant=LP.pack(_plant_params(cfg)),
+                 V_2=V_2, n_theta=n_theta)
