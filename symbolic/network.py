@@ -34,7 +34,9 @@ def sigmoid_weights(n_sigmoid, seed, scale):
 
 
 def sigmoid(x):
-    return 1 / (1 + ca.exp(-x))
+    """Logistic sigmoid as (1 + tanh(x/2))/2: 1/(1+exp(-x)) overflows for large -x
+    and its Jacobian becomes inf/inf = NaN where the value is a finite 0."""
+    return (1 + ca.tanh(x / 2)) / 2
 
 
 def jump_unit(x, k, shape):
