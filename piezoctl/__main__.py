@@ -1,0 +1,5 @@
+"""``python -m piezoctl`` == the ``piezoctl`` console script."""
+from piezoctl.cli import main
+
+if __name__ == "__main__":
+    raise SystemExit(main())

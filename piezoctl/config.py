@@ -1,0 +1,392 @@
+"""Configuration: load, validate, dump and hash a piezoctl config.
+
+A config is a nested plain dict, ``cfg["plant"]["m"]``, with exactly the tables and
+keys of the embedded default ``piezoctl/default.toml``.
+
+Rules (docs/config.md is the reference):
+
+* ``load_config()`` returns the embedded default; ``load_config(path)`` reads a user
+  file, which must be **complete**: every table and every key of the default must be
+  present (``plant.m: missing required key``) and nothing else may be
+  (``plant.mass: unknown key``).  Nothing is silently taken from the default.
+* Float fields accept TOML integers (normalised to ``float``) but not booleans or
+  strings; integer fields require integers.  NaN and infinities are rejected.
+* Any violation raises :class:`ConfigError`, whose message is one line naming the
+  dotted key and the rule, e.g. ``plant.m: must be > 0, got -0.016``.  Only the
+  first error is reported, in a deterministic order: structure and types first
+  (table order, then key order), then value rules (table order, then key order).
+"""
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import math
+import os
+import tomllib
+from importlib import resources
+
+__all__ = [
+    "ConfigError",
+    "SCHEMA",
+    "TABLES",
+    "load_config",
+    "loads_config",
+    "default_config",
+    "validate",
+    "dump_toml",
+    "config_hash",
+    "derived",
+]
+
+
+class ConfigError(ValueError):
+    """Invalid configuration. ``str(err)`` is one line: ``<dotted.key>: <rule>``."""
+
+    def __init__(self, key: str, rule: str):
+        self.key = key
+        self.rule = rule
+        msg = f"{key}: {rule}" if key else rule
+        super().__init__(" ".join(str(msg).split()))  # guarantee a single line
+
+
+# --------------------------------------------------------------------------- schema
+# Field kinds: "float" (int accepted, normalised), "int", "float3" (array of 3 floats),
+# ("str", allowed values).
+F, I, F3 = "float", "int", "float3"
+
+SCHEMA: dict[str, dict[str, object]] = {
+    "plant": {"m": F, "b": F, "k": F, "c": F},
+    "hysteresis": {
+        "model": ("str", ("piezo", "piecewise_linear")),
+        "alpha": F, "a": F, "b_bar": F, "v_s": F, "a1": F, "a2": F, "a3": F,
+    },
+    "network": {
+        "n_sigmoid": I, "n_jump": I, "jump_shape": F, "seed": I,
+        "sigmoid_weight_scale": F,
+    },
+    "gains": {
+        "lambda_p": F, "k_pd": F, "k_b": F, "eta": F, "gamma": F, "beta": F,
+        "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F,
+    },
+    "bounds": {
+        "a_min": F, "a_max": F, "theta_p_min": F3, "theta_p_max": F3,
+        "K_a_hat_min": F, "K_a_hat_max": F, "W_1N": F, "eps_1N": F, "M_tau": F,
+    },
+    "initial": {
+        "y_hat": F, "tau_hat": F, "theta_p_hat": F3, "mu_hat": F, "K_a_hat": F,
+        "W_hat": F, "v": F, "y": F, "y_dot": F, "tau_pr": F,
+    },
+    "reference": {"amplitude": F, "frequency_hz": F},
+    "simulation": {"duration": F, "rtol": F, "atol": F, "substeps": I},
+    "target": {
+        "sample_period": F, "precision": ("str", ("float", "double")),
+        "v_min": F, "v_max": F, "dv_max": F,
+        "sample_period_min": F, "sample_period_max": F,
+    },
+}
+TABLES = tuple(SCHEMA)
+
+
+def _fmt(x) -> str:
+    """Short, exact-enough rendering of a value for error messages."""
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, float):
+        if math.isfinite(x) and x.is_integer() and abs(x) < 1e16:
+            return str(int(x))
+        return repr(x)
+    if isinstance(x, str):
+        return json.dumps(x)
+    if isinstance(x, list):
+        return "[" + ", ".join(_fmt(v) for v in x) + "]"
+    if isinstance(x, dict):
+        return "a table"
+    return repr(x)
+
+
+def _tname(x) -> str:
+    return {bool: "bool", int: "integer", float: "float", str: "string",
+            list: "array", dict: "table"}.get(type(x), type(x).__name__)
+
+
+# ------------------------------------------------------------ structure and types
+def _check_float(key: str, x) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float)):
+        raise ConfigError(key, f"must be a number, got {_tname(x)} {_fmt(x)}")
+    x = float(x)
+    if not math.isfinite(x):
+        raise ConfigError(key, f"must be finite, got {_fmt(x)}")
+    return x
+
+
+def _check_value(key: str, kind, x):
+    if kind == F:
+        return _check_float(key, x)
+    if kind == I:
+        if isinstance(x, bool) or not isinstance(x, int):
+            raise ConfigError(key, f"must be an integer, got {_tname(x)} {_fmt(x)}")
+        return int(x)
+    if kind == F3:
+        if not isinstance(x, list):
+            raise ConfigError(key, f"must be an array of 3 numbers, got {_tname(x)} {_fmt(x)}")
+        if len(x) != 3:
+            raise ConfigError(key, f"must be an array of exactly 3 numbers, got {len(x)}")
+        return [_check_float(f"{key}[{i}]", v) for i, v in enumerate(x)]
+    if isinstance(kind, tuple) and kind[0] == "str":
+        allowed = kind[1]
+        if not isinstance(x, str):
+            raise ConfigError(key, f"must be a string, got {_tname(x)} {_fmt(x)}")
+        if x not in allowed:
+            raise ConfigError(key, f"must be one of {'|'.join(allowed)}, got {_fmt(x)}")
+        return x
+    raise AssertionError(f"bad schema kind {kind!r}")  # pragma: no cover
+
+
+def _check_structure(raw) -> dict:
+    if not isinstance(raw, dict):
+        raise ConfigError("", f"config must be a table, got {_tname(raw)}")
+    for name, val in raw.items():
+        if name not in SCHEMA:
+            if isinstance(val, dict):
+                raise ConfigError(name, "unknown table")
+            raise ConfigError(name, "unknown key (top-level keys are not allowed; expected a [table])")
+    out: dict = {}
+    for table, fields in SCHEMA.items():
+        if table not in raw:
+            raise ConfigError(table, "missing required table")
+        tab = raw[table]
+        if not isinstance(tab, dict):
+            raise ConfigError(table, f"must be a table, got {_tname(tab)}")
+        for key in tab:
+            if key not in fields:
+                raise ConfigError(f"{table}.{key}", "unknown key")
+        out[table] = {}
+        for key, kind in fields.items():
+            dotted = f"{table}.{key}"
+            if key not in tab:
+                raise ConfigError(dotted, "missing required key")
+            out[table][key] = _check_value(dotted, kind, tab[key])
+    return out
+
+
+# ------------------------------------------------------------------- value rules
+def _gt(lo):
+    return lambda x, c: None if x > lo else f"must be > {_fmt(lo)}, got {_fmt(x)}"
+
+
+def _ge(lo):
+    return lambda x, c: None if x >= lo else f"must be >= {_fmt(lo)}, got {_fmt(x)}"
+
+
+def _lt(hi):
+    return lambda x, c: None if x < hi else f"must be < {_fmt(hi)}, got {_fmt(x)}"
+
+
+def _lt_key(other: str):
+    t, k = other.split(".")
+    return lambda x, c: (None if x < c[t][k]
+                         else f"must be < {other} ({_fmt(c[t][k])}), got {_fmt(x)}")
+
+
+def _le_key(other: str):
+    t, k = other.split(".")
+    return lambda x, c: (None if x <= c[t][k]
+                         else f"must be <= {other} ({_fmt(c[t][k])}), got {_fmt(x)}")
+
+
+def _ge_key(other: str):
+    t, k = other.split(".")
+    return lambda x, c: (None if x >= c[t][k]
+                         else f"must be >= {other} ({_fmt(c[t][k])}), got {_fmt(x)}")
+
+
+def _in_keys(lo: str, hi: str):
+    (lt, lk), (ht, hk) = lo.split("."), hi.split(".")
+    return lambda x, c: (None if c[lt][lk] <= x <= c[ht][hk] else
+                         f"must be in [{lo}, {hi}] = [{_fmt(c[lt][lk])}, {_fmt(c[ht][hk])}], got {_fmt(x)}")
+
+
+def _mu_range(x, c):
+    lo = c["bounds"]["a_min"] / c["bounds"]["a_max"]
+    if lo <= x <= 1.0:
+        return None
+    return f"must be in [bounds.a_min/bounds.a_max, 1] = [{_fmt(lo)}, 1], got {_fmt(x)}"
+
+
+# Per-key rules, in key order.  Value rules for float3 arrays are per element; a rule
+# there is a callable (i, x_i, cfg) -> message or None.
+def _theta_min_rule(i, x, c):
+    if i in (0, 1) and not x > 0:
+        return f"must be > 0 (theta_{i + 1} = {'m' if i == 0 else 'b'}/(k c) > 0), got {_fmt(x)}"
+    hi = c["bounds"]["theta_p_max"][i]
+    if not x < hi:
+        return f"must be < bounds.theta_p_max[{i}] ({_fmt(hi)}), got {_fmt(x)}"
+    return None
+
+
+def _theta_hat_rule(i, x, c):
+    lo, hi = c["bounds"]["theta_p_min"][i], c["bounds"]["theta_p_max"][i]
+    if lo <= x <= hi:
+        return None
+    return (f"must be in [bounds.theta_p_min[{i}], bounds.theta_p_max[{i}]] = "
+            f"[{_fmt(lo)}, {_fmt(hi)}], got {_fmt(x)}")
+
+
+RULES: dict[str, dict[str, list]] = {
+    "plant": {"m": [_gt(0)], "b": [_ge(0)], "k": [_gt(0)], "c": [_gt(0)]},
+    "hysteresis": {
+        "alpha": [_gt(0)], "a": [_gt(0)], "b_bar": [_gt(0)], "v_s": [_gt(0)],
+        "a1": [_gt(0)], "a2": [_gt(0)], "a3": [_gt(0), _lt(1)],
+    },
+    "network": {
+        "n_sigmoid": [_ge(0)], "n_jump": [_ge(1)], "jump_shape": [_gt(0)],
+        "seed": [_ge(0)], "sigmoid_weight_scale": [_gt(0)],
+    },
+    "gains": {
+        "lambda_p": [_gt(0)], "k_pd": [_gt(0)], "k_b": [_gt(0)], "eta": [_gt(0)],
+        "gamma": [_gt(0)], "beta": [_gt(0)], "K_pr": [_gt(0)], "L1": [_gt(0)],
+        "L2": [_ge(0)], "Gamma": [_gt(0)], "k_p1": [_ge(0)],
+    },
+    "bounds": {
+        "a_min": [_gt(0), _lt_key("bounds.a_max")],
+        "theta_p_min": [("elem", _theta_min_rule)],
+        "K_a_hat_min": [_gt(0), _lt_key("bounds.K_a_hat_max")],
+        "W_1N": [_gt(0)], "eps_1N": [_ge(0)], "M_tau": [_gt(0)],
+    },
+    "initial": {
+        "theta_p_hat": [("elem", _theta_hat_rule)],
+        "mu_hat": [_mu_range],
+        "K_a_hat": [_in_keys("bounds.K_a_hat_min", "bounds.K_a_hat_max")],
+        # tau_pr: finite (type check); no further rule.
+    },
+    "reference": {"amplitude": [_gt(0)], "frequency_hz": [_gt(0)]},
+    "simulation": {
+        "duration": [_gt(0)], "rtol": [_gt(0), _lt(1)], "atol": [_gt(0)],
+        "substeps": [_ge(1)],
+    },
+    "target": {
+        "sample_period": [_gt(0), _ge_key("target.sample_period_min"),
+                          _le_key("target.sample_period_max")],
+        "v_min": [_lt_key("target.v_max")],
+        "dv_max": [_gt(0)],
+        # sample_period_min <= sample_period_max follows from the sample_period rules.
+        "sample_period_min": [_gt(0)],
+    },
+}
+
+
+def _check_rules(cfg: dict) -> None:
+    for table, fields in SCHEMA.items():
+        rules = RULES.get(table, {})
+        for key in fields:
+            for rule in rules.get(key, ()):
+                x = cfg[table][key]
+                if isinstance(rule, tuple) and rule[0] == "elem":
+                    for i, xi in enumerate(x):
+                        msg = rule[1](i, xi, cfg)
+                        if msg:
+                            raise ConfigError(f"{table}.{key}[{i}]", msg)
+                    continue
+                msg = rule(x, cfg)
+                if msg:
+                    raise ConfigError(f"{table}.{key}", msg)
+
+
+def validate(raw: dict) -> dict:
+    """Validate a raw (parsed) config; return a normalised deep copy or raise ConfigError."""
+    cfg = _check_structure(raw)
+    _check_rules(cfg)
+    return cfg
+
+
+# ------------------------------------------------------------------ load and dump
+def loads_config(text: str, source: str = "<string>") -> dict:
+    """Parse and validate TOML text (must be a complete config)."""
+    try:
+        raw = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(source, f"TOML syntax error: {e}") from None
+    return validate(raw)
+
+
+def default_config() -> dict:
+    """The embedded default config (validated, a fresh copy)."""
+    text = resources.files("piezoctl").joinpath("default.toml").read_text(encoding="utf-8")
+    return loads_config(text, source="piezoctl/default.toml")
+
+
+def load_config(path: str | os.PathLike | None = None) -> dict:
+    """Load and validate a config file; ``None`` gives the embedded default.
+
+    Raises ConfigError for a missing or unreadable file, a TOML syntax error, and
+    every validation rule.
+    """
+    if path is None:
+        return default_config()
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as f:
+            data = f.read()
+        text = data.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        reason = e.strerror if isinstance(e, OSError) and e.strerror else str(e)
+        raise ConfigError(path, f"cannot read config file: {reason}") from None
+    return loads_config(text, source=path)
+
+
+def _toml_value(x) -> str:
+    if isinstance(x, bool):
+        return "true" if x else "false"
+    if isinstance(x, int):
+        return str(x)
+    if isinstance(x, float):
+        r = repr(x)  # exact round trip; 'inf'/'nan' are valid TOML too
+        return r
+    if isinstance(x, str):
+        return json.dumps(x, ensure_ascii=False)  # a valid TOML basic string
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join(_toml_value(v) for v in x) + "]"
+    raise TypeError(f"cannot dump {type(x).__name__} to TOML")
+
+
+def dump_toml(cfg: dict) -> str:
+    """Render a config as TOML: ``[table]`` headers, one ``key = value`` per line.
+
+    Tables and keys come in schema order (then any extra ones in dict order), so the
+    text is canonical: ``loads_config(dump_toml(cfg)) == cfg`` for a valid cfg.
+    """
+    lines: list[str] = []
+    tables = [t for t in SCHEMA if t in cfg] + [t for t in cfg if t not in SCHEMA]
+    for table in tables:
+        tab = cfg[table]
+        fields = SCHEMA.get(table, {})
+        keys = [k for k in fields if k in tab] + [k for k in tab if k not in fields]
+        if lines:
+            lines.append("")
+        lines.append(f"[{table}]")
+        for key in keys:
+            lines.append(f"{key} = {_toml_value(tab[key])}")
+    return "\n".join(lines) + "\n"
+
+
+def config_hash(cfg: dict) -> str:
+    """First 16 hex digits of sha256(dump_toml(cfg))."""
+    return hashlib.sha256(dump_toml(cfg).encode("utf-8")).hexdigest()[:16]
+
+
+def derived(cfg: dict) -> dict:
+    """Small dict of quantities derived from a validated config."""
+    p, b, n = cfg["plant"], cfg["bounds"], cfg["network"]
+    kc = p["k"] * p["c"]
+    return {
+        "mu_min": b["a_min"] / b["a_max"],
+        "mu_max": 1.0,
+        "theta_p_true": [p["m"] / kc, p["b"] / kc, 1.0 / p["c"]],
+        "n_theta": n["n_sigmoid"] + 3 * n["n_jump"],
+    }
+
+
+def copy_config(cfg: dict) -> dict:
+    """Deep copy (configs are plain nested dicts)."""
+    return copy.deepcopy(cfg)

@@ -1,0 +1,198 @@
+"""``piezoctl run``: the whole pipeline as a list of stages.
+
+Each stage is a :class:`Stage` (name, target).  ``target`` is either a callable or a
+lazy ``"module:function"`` string; the function takes the :class:`Context` and
+returns ``(ok: bool, key: str)`` where *key* is the stage's key number as text
+(e.g. ``"25 functions"``, ``"rms e_p 4.1e-3"``).  A target whose module or function
+does not exist yet is reported as ``not built yet`` and does not fail the run.
+
+To plug in a real stage, create the function named in :data:`STAGES` (or edit the
+entry).  Stage 1 (validate config) always runs before ``--out`` is created; a bad
+config gives exit code 2 and writes nothing.
+
+Exit codes: 0 every built stage passed, 1 some stage failed, 2 bad config.
+``DIR/report.json`` records every stage (name, status pass/fail/not-built, key,
+seconds); it and ``DIR/config.toml`` are written atomically.
+"""
+from __future__ import annotations
+
+import importlib
+import os
+import sys
+import time
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Union
+
+from piezoctl import __version__
+from piezoctl.config import ConfigError, config_hash, dump_toml, load_config
+from piezoctl.jsonio import write_json_atomic, write_text_atomic
+
+StageFn = Callable[["Context"], "tuple[bool, str]"]
+
+
+class NotBuilt(Exception):
+    """The stage's implementation does not exist yet."""
+
+
+@dataclass
+class Context:
+    """What stages share: the validated config, the output dir, and results so far."""
+    cfg: dict
+    out: Path
+    args: object = None
+    config_path: str | None = None
+    model: object = None                       # set by stage 2
+    results: dict = field(default_factory=dict)  # stage name -> StageResult
+    data: dict = field(default_factory=dict)     # free-form hand-over between stages
+
+
+@dataclass
+class StageResult:
+    name: str
+    status: str          # "pass" | "fail" | "not-built"
+    key: str
+    seconds: float
+
+    def as_dict(self) -> dict:
+        return {"name": self.name, "status": self.status, "key": self.key,
+                "seconds": round(self.seconds, 6)}
+
+
+@dataclass
+class Stage:
+    name: str
+    target: Union[str, StageFn]
+
+    def resolve(self) -> StageFn:
+        if callable(self.target):
+            return self.target
+        modname, funcname = self.target.split(":")
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as e:
+            parts = modname.split(".")
+            if e.name in {".".join(parts[:i]) for i in range(1, len(parts) + 1)}:
+                raise NotBuilt(self.target) from None
+            raise
+        fn = getattr(mod, funcname, None)
+        if fn is None:
+            raise NotBuilt(self.target)
+        return fn
+
+
+# ------------------------------------------------------------------ built-in stages
+def stage_build_model(ctx: Context):
+    """Stage 2: build the symbolic model (piezoctl.symbolic.model.build_model)."""
+    try:
+        from piezoctl.symbolic.model import build_model
+    except ModuleNotFoundError as e:
+        if e.name in ("piezoctl.symbolic", "piezoctl.symbolic.model"):
+            raise NotBuilt("piezoctl.symbolic.model:build_model") from None
+        raise
+    except ImportError as e:  # module exists but has no build_model yet
+        if "build_model" in str(e):
+            raise NotBuilt("piezoctl.symbolic.model:build_model") from None
+        raise
+    ctx.model = build_model(ctx.cfg)
+    funcs = getattr(ctx.model, "functions", None)
+    key = f"{len(funcs)} functions" if funcs is not None else "built"
+    return True, key
+
+
+#: The pipeline, in order.  Stage 1 (validate config) is handled by cmd_run itself,
+#: before the output directory exists; its entry here is for numbering and the report.
+STAGES: list[Stage] = [
+    Stage("validate config", lambda ctx: (True, f"hash {config_hash(ctx.cfg)}")),
+    Stage("build symbolic model", stage_build_model),
+    Stage("generate", "piezoctl.codegen.stages:stage_generate"),
+    Stage("SIL", "piezoctl.codegen.stages:stage_sil"),
+    Stage("PIL", "piezoctl.codegen.stages:stage_pil"),
+    Stage("gain conditions", "piezoctl.verify.stages:stage_gain_conditions"),
+    Stage("stability", "piezoctl.verify.stages:stage_stability"),
+    Stage("simulate", "piezoctl.sim_stages:stage_simulate"),
+    Stage("report", "piezoctl.codegen.stages:stage_report"),
+]
+
+
+def _one_line(s: str) -> str:
+    return " ".join(str(s).split())
+
+
+def _progress(i: int, n: int, name: str, verdict: str, seconds: float) -> None:
+    print(f"[{i}/{n}] {name} ... {verdict} ({seconds:.2f} s)", flush=True)
+
+
+def _verdict(res: StageResult) -> str:
+    if res.status == "not-built":
+        return "not built yet"
+    word = "pass" if res.status == "pass" else "FAIL"
+    return f"{word}: {res.key}" if res.key else word
+
+
+def run_stage(stage: Stage, ctx: Context) -> StageResult:
+    t0 = time.perf_counter()
+    try:
+        fn = stage.resolve()
+        ok, key = fn(ctx)
+        status = "pass" if ok else "fail"
+        key = _one_line(key)
+    except NotBuilt:
+        status, key = "not-built", ""
+    except ConfigError:
+        raise
+    except Exception as e:  # a bug or a crash in a stage fails that stage, not the run
+        status, key = "fail", _one_line(f"{type(e).__name__}: {e}")
+        traceback.print_exc(file=sys.stderr)
+    res = StageResult(stage.name, status, key, time.perf_counter() - t0)
+    ctx.results[stage.name] = res
+    return res
+
+
+def run_pipeline(cfg: dict, out: Path, stages: list[Stage] | None = None,
+                 args=None, config_path: str | None = None,
+                 validate_seconds: float = 0.0) -> int:
+    """Run stages 2.. (stage 1, validation, is done by the caller); return exit code."""
+    stages = STAGES if stages is None else stages
+    n = len(stages)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = Context(cfg=cfg, out=out, args=args, config_path=config_path)
+    results = [StageResult(stages[0].name, "pass", f"hash {config_hash(cfg)}", validate_seconds)]
+    ctx.results[stages[0].name] = results[0]
+    _progress(1, n, stages[0].name, _verdict(results[0]), validate_seconds)
+    write_text_atomic(out / "config.toml", dump_toml(cfg))
+    for i, stage in enumerate(stages[1:], start=2):
+        res = run_stage(stage, ctx)
+        results.append(res)
+        _progress(i, n, stage.name, _verdict(res), res.seconds)
+    failed = [r.name for r in results if r.status == "fail"]
+    rc = 1 if failed else 0
+    report = {
+        "piezoctl_version": __version__,
+        "config": config_path or "<embedded default>",
+        "config_hash": config_hash(cfg),
+        "exit_code": rc,
+        "stages": [r.as_dict() for r in results],
+    }
+    write_json_atomic(out / "report.json", report)
+    built = sum(r.status != "not-built" for r in results)
+    summary = f"{built}/{n} stages built, " + (f"FAILED: {', '.join(failed)}" if failed else "all built stages passed")
+    print(f"piezoctl run: {summary}; report {out / 'report.json'}", flush=True)
+    return rc
+
+
+def cmd_run(args) -> int:
+    n = len(STAGES)
+    config_path = getattr(args, "config", None)
+    t0 = time.perf_counter()
+    try:
+        cfg = load_config(config_path)
+    except ConfigError:
+        _progress(1, n, STAGES[0].name, "FAIL", time.perf_counter() - t0)
+        raise  # the CLI prints the one-line error and exits 2; nothing was written
+    out = Path(getattr(args, "out", None) or "./piezoctl-out")
+    if out.exists() and not out.is_dir():
+        raise ConfigError("--out", f"{os.fspath(out)} exists and is not a directory")
+    return run_pipeline(cfg, out, args=args, config_path=config_path,
+                        validate_seconds=time.perf_counter() - t0)

@@ -1,0 +1,1 @@
+"""piezoctl.verify: verify stage of the piezoctl pipeline."""
