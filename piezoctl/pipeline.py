@@ -112,8 +112,18 @@ STAGES: list[Stage] = [
     Stage("gain conditions", "piezoctl.verify.stages:stage_gain_conditions"),
     Stage("stability", "piezoctl.verify.stages:stage_stability"),
     Stage("simulate", "piezoctl.sim_stages:stage_simulate"),
-    Stage("report", "piezoctl.codegen.stages:stage_report"),
+    Stage("report", "piezoctl.pipeline:stage_report"),
 ]
+
+
+def stage_report(ctx: Context):
+    """Stage 9: report.html + report.json (piezoctl.report); its own row is included."""
+    from piezoctl.report import write_report
+    own = StageResult("report", "pass", "report.html", 0.0)
+    rows = [r for name, r in ctx.results.items() if name != "report"] + [own]
+    ctx.data["report_rows"] = rows
+    html_path, _ = write_report(ctx, rows)
+    return True, html_path.name
 
 
 def _one_line(s: str) -> str:
@@ -168,14 +178,19 @@ def run_pipeline(cfg: dict, out: Path, stages: list[Stage] | None = None,
         _progress(i, n, stage.name, _verdict(res), res.seconds)
     failed = [r.name for r in results if r.status == "fail"]
     rc = 1 if failed else 0
-    report = {
+    report_path = out / "report.json"
+    report = {}
+    if report_path.exists():  # written by stage 9 (verdict, sections, claims)
+        import json
+        report = json.loads(report_path.read_text())
+    report.update({
         "piezoctl_version": __version__,
         "config": config_path or "<embedded default>",
         "config_hash": config_hash(cfg),
         "exit_code": rc,
         "stages": [r.as_dict() for r in results],
-    }
-    write_json_atomic(out / "report.json", report)
+    })
+    write_json_atomic(report_path, report)
     built = sum(r.status != "not-built" for r in results)
     summary = f"{built}/{n} stages built, " + (f"FAILED: {', '.join(failed)}" if failed else "all built stages passed")
     print(f"piezoctl run: {summary}; report {out / 'report.json'}", flush=True)

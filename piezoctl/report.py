@@ -1,0 +1,108 @@
+"""Stage 9 of ``piezoctl run``: a self-contained ``report.html`` and ``report.json``.
+
+The HTML has no external ``src``, stylesheet or script: figures are embedded as
+base64 PNG data URIs, the style sheet is inline. Sections are filled from what
+earlier stages left in ``ctx.data``:
+
+- ``figures``: {caption: path to PNG}
+- ``sections``: {stage name: {"title", "rows": [(label, value)], "table": (header, rows)}}
+- ``claims``: [(paper claim, what we measured, verdict)]
+"""
+from __future__ import annotations
+
+import base64
+import html
+from pathlib import Path
+
+from piezoctl import __version__
+from piezoctl.config import config_hash
+from piezoctl.jsonio import write_json_atomic, write_text_atomic
+
+_STYLE = """
+body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}
+table{border-collapse:collapse;margin:1em 0}td,th{border:1px solid #bbb;padding:4px 8px;text-align:left}
+th{background:#eee}.pass{color:#060;font-weight:bold}.fail{color:#b00;font-weight:bold}
+.not-built,.skip{color:#a60;font-weight:bold}img{max-width:100%;border:1px solid #ddd;margin:4px 0}
+code{background:#f4f4f4;padding:1px 3px}
+"""
+
+
+def _anchor(name: str) -> str:
+    return "s-" + "".join(c if c.isalnum() else "-" for c in name.lower())
+
+
+def _esc(x) -> str:
+    return html.escape(str(x))
+
+
+def _table(header, rows) -> str:
+    head = "".join(f"<th>{_esc(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{_esc(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _img(path: Path, caption: str) -> str:
+    data = base64.b64encode(Path(path).read_bytes()).decode("ascii")
+    return (f"<figure><img alt='{_esc(caption)}' src='data:image/png;base64,{data}'>"
+            f"<figcaption>{_esc(caption)}</figcaption></figure>")
+
+
+def verdict_rows(results) -> list[dict]:
+    """One row per check: name, status, key number, link (shared by HTML and JSON)."""
+    return [{"name": r.name, "status": r.status, "key": r.key, "section": "#" + _anchor(r.name)}
+            for r in results]
+
+
+def render_html(cfg, results, data) -> str:
+    rows = verdict_rows(results)
+    parts = [f"<!DOCTYPE html><html><head><meta charset='utf-8'><title>piezoctl report</title>"
+             f"<style>{_STYLE}</style></head><body>",
+             f"<h1>piezoctl report</h1><p>piezoctl {_esc(__version__)}, config hash "
+             f"<code>{config_hash(cfg)}</code></p>",
+             "<h2 id='verdict'>Verdict</h2><table><tr><th>check</th><th>result</th><th>key number</th></tr>"]
+    for r in rows:
+        parts.append(f"<tr><td><a href='{r['section']}'>{_esc(r['name'])}</a></td>"
+                     f"<td class='{r['status']}'>{_esc(r['status'])}</td><td>{_esc(r['key'])}</td></tr>")
+    parts.append("</table>")
+    figs = data.get("figures", {})
+    if figs:
+        parts.append("<h2 id='figures'>Figures</h2>")
+        parts += [_img(p, cap) for cap, p in figs.items() if Path(p).exists()]
+    sections = data.get("sections", {})
+    for r in results:
+        sec = sections.get(r.name, {})
+        parts.append(f"<h2 id='{_anchor(r.name)}'>{_esc(sec.get('title', r.name))}</h2>")
+        parts.append(f"<p>result: <span class='{r.status}'>{_esc(r.status)}</span> "
+                     f"&mdash; {_esc(r.key)} ({r.seconds:.2f} s)</p>")
+        if sec.get("text"):
+            parts.append(f"<p>{_esc(sec['text'])}</p>")
+        if sec.get("rows"):
+            parts.append(_table(("quantity", "value"), sec["rows"]))
+        if sec.get("table"):
+            parts.append(_table(*sec["table"]))
+        for cap, p in sec.get("figures", {}).items():
+            if Path(p).exists():
+                parts.append(_img(p, cap))
+    claims = data.get("claims", [])
+    parts.append("<h2 id='claims'>What the paper claims vs what we measured</h2>")
+    parts.append(_table(("paper claims", "we measured", "verdict"), claims) if claims
+                 else "<p>No measurements were available for the paper's claims in this run.</p>")
+    parts.append("</body></html>")
+    return "\n".join(parts)
+
+
+def write_report(ctx, results) -> tuple[Path, Path]:
+    """Write report.html and report.json into ctx.out, atomically."""
+    out = Path(ctx.out)
+    html_path, json_path = out / "report.html", out / "report.json"
+    write_text_atomic(html_path, render_html(ctx.cfg, results, ctx.data))
+    payload = {
+        "piezoctl_version": __version__,
+        "config_hash": config_hash(ctx.cfg),
+        "verdict": verdict_rows(results),
+        "claims": [list(c) for c in ctx.data.get("claims", [])],
+        "sections": {k: {kk: vv for kk, vv in v.items() if kk != "figures"}
+                     for k, v in ctx.data.get("sections", {}).items()},
+    }
+    write_json_atomic(json_path, payload)
+    return html_path, json_path
