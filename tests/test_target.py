@@ -1,0 +1,350 @@
+"""On-target proof of the Cortex-M4F infrastructure (codegen.target).
+
+A stand-in C step function (expf, tanhf, fabsf) plays the part of the future
+generated controller: it must cross-compile warning-free under the strict
+flags, need no double-precision symbol, link, run on QEMU mps2-an386 with hex
+vectors in and out, and agree with numpy float32.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from piezoctl.codegen import target
+
+STEP_C = r"""
+#include <math.h>
+#include "demo_step.h"
+
+float demo_step(const float *x, float *y)
+{
+    y[0] = expf(-fabsf(x[0])) * 0.5f;
+    y[1] = tanhf(x[1] * x[2]);
+    return y[0] + y[1];
+}
+"""
+
+STEP_H = r"""
+#ifndef DEMO_STEP_H
+#define DEMO_STEP_H
+float demo_step(const float *x, float *y);
+#endif
+"""
+
+# Reads one 3-float vector per line until EOF, answers y0 y1 return; the exit
+# code 40 + (vectors processed) proves exit codes come back through QEMU.
+MAIN_C = r"""
+#include <stdio.h>
+#include "demo_step.h"
+#include "harness_io.h"
+
+int main(void)
+{
+    float x[3];
+    float out[3];
+    int lines = 0;
+
+    while (hio_read_f32_line(stdin, x, 3u) == 3) {
+        out[2] = demo_step(x, out);
+        if (hio_write_f32_line(stdout, out, 3u) != 0) {
+            return 2;
+        }
+        ++lines;
+    }
+    return 40 + lines;
+}
+"""
+
+# Cross-check for instruction counting: with -icount shift=0 every guest
+# instruction takes 1 ns of virtual time and SysTick on the CPU clock
+# (25 MHz on mps2) ticks once per 40 instructions.
+SYSTICK_MAIN_C = r"""
+#include <stdint.h>
+#include <stdio.h>
+#include "demo_step.h"
+#include "harness_io.h"
+
+#define SYST_CSR (*(volatile uint32_t *)0xE000E010u)
+#define SYST_RVR (*(volatile uint32_t *)0xE000E014u)
+#define SYST_CVR (*(volatile uint32_t *)0xE000E018u)
+#define CALLS 1000
+
+int main(void)
+{
+    float x[3] = {1.0f, 0.5f, 2.0f};
+    float y[3];
+    uint32_t t[2];
+    int i;
+
+    SYST_RVR = 0x00FFFFFFu;
+    SYST_CVR = 0u;
+    SYST_CSR = 5u; /* enable, processor clock, no interrupt */
+    while (SYST_CVR == 0u) {
+    }
+    t[0] = SYST_CVR;
+    for (i = 0; i < CALLS; ++i) {
+        y[2] = demo_step(x, y);
+        __asm volatile("" ::: "memory");
+    }
+    t[1] = SYST_CVR;
+    return hio_write_u32_line(stdout, t, 2u) == 0 ? 0 : 1;
+}
+"""
+
+# Same as STEP_C but sloppy: a double libm call and a double literal.  (Not
+# `1.0 * x`: gcc proves that exact and folds the double away.)
+DOUBLE_STEP_C = r"""
+#include <math.h>
+#include "demo_step.h"
+
+float demo_step(const float *x, float *y)
+{
+    y[0] = (float)exp(-fabsf(x[0])) * 0.5f;
+    y[1] = (float)(2.1 * x[1]) * x[2];
+    return y[0] + y[1];
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def toolchain():
+    target.require_toolchain()
+
+
+@pytest.fixture(scope="module")
+def src_dir(tmp_path_factory, toolchain):
+    d = tmp_path_factory.mktemp("demo_src")
+    for name, text in {
+        "demo_step.c": STEP_C,
+        "demo_step.h": STEP_H,
+        "main.c": MAIN_C,
+        "systick_main.c": SYSTICK_MAIN_C,
+        "double_step.c": DOUBLE_STEP_C,
+    }.items():
+        (d / name).write_text(text)
+    return d
+
+
+@pytest.fixture(scope="module")
+def step_obj(src_dir):
+    return target.compile_object(src_dir / "demo_step.c", src_dir / "obj", [src_dir])
+
+
+@pytest.fixture(scope="module")
+def firmware(src_dir, step_obj):
+    main_obj = target.compile_object(src_dir / "main.c", src_dir / "obj", [src_dir])
+    return target.link_firmware([step_obj, main_obj], src_dir / "fw" / "demo.elf", [src_dir])
+
+
+def _inputs(n: int = 200, seed: int = 7) -> np.ndarray:
+    """Random float32 vectors plus edge cases (signed zeros, tiny, large)."""
+    rng = np.random.default_rng(seed)
+    x = np.empty((n, 3), dtype=np.float32)
+    x[:, 0] = rng.uniform(-20.0, 20.0, n)
+    x[:, 1:] = rng.uniform(-3.0, 3.0, (n, 2))
+    edges = np.array(
+        [[0.0, 0.0, 0.0], [-0.0, -0.0, 1.0], [1e-30, 1e-20, 1e-20], [80.0, 10.0, 10.0], [-80.0, -10.0, 10.0]],
+        dtype=np.float32,
+    )
+    return np.vstack([edges, x])
+
+
+def _reference(x: np.ndarray) -> np.ndarray:
+    """numpy float32 mirror of demo_step, operation by operation."""
+    x = x.astype(np.float32)
+    y0 = np.exp(-np.abs(x[:, 0])) * np.float32(0.5)
+    y1 = np.tanh(x[:, 1] * x[:, 2])
+    return np.stack([y0, y1, y0 + y1], axis=1).astype(np.float32)
+
+
+# Tolerance, derived rather than guessed: newlib's expf/tanhf and numpy's
+# float32 exp/tanh are each within 2 ulp of the exact result, so two of them
+# differ by at most 4 ulp of the result; *0.5f, |x|, -x are exact and x1*x2
+# is one IEEE rounding on both sides (identical).  The sum inherits both
+# terms' tolerances plus half an ulp of its own rounding (taken as one ulp).
+LIBM_ULP = 2.0
+
+
+def _tolerance(ref: np.ndarray) -> np.ndarray:
+    """Per-element absolute tolerance for _reference's three outputs."""
+    ulp = np.spacing(np.abs(ref)).astype(np.float64)
+    tol = np.empty_like(ulp)
+    tol[:, 0] = 2 * LIBM_ULP * ulp[:, 0]
+    tol[:, 1] = 2 * LIBM_ULP * ulp[:, 1]
+    tol[:, 2] = tol[:, 0] + tol[:, 1] + ulp[:, 2]
+    return tol
+
+
+# ---------------------------------------------------------------- host only
+
+
+def test_toolchain_status_reports_each_tool():
+    status = target.toolchain_status()
+    assert set(status) >= {"arm-none-eabi-gcc", "arm-none-eabi-size", "arm-none-eabi-nm", "qemu-system-arm"}
+    assert all(isinstance(v, bool) for v in status.values())
+
+
+def test_missing_tool_message_names_debian_package():
+    status = {"arm-none-eabi-gcc": False, "qemu-system-arm": False, "newlib": False}
+    msg = target.missing_tools_message(status)
+    for pkg in ("gcc-arm-none-eabi", "qemu-system-arm", "libnewlib-arm-none-eabi"):
+        assert pkg in msg
+
+
+def test_flags_are_strict_single_precision():
+    flags = target.M4F_FLAGS
+    for flag in ("-mfpu=fpv4-sp-d16", "-mfloat-abi=hard", "-Wdouble-promotion", "-Werror", "-fstack-usage"):
+        assert flag in flags
+    assert "-ffast-math" not in flags
+    assert "-fsingle-precision-constant" not in flags
+
+
+def test_double_precision_classifier():
+    flagged = ["exp", "tanh", "fabs", "sqrt", "pow", "__aeabi_dmul", "__aeabi_f2d", "__aeabi_d2f",
+               "__aeabi_i2d", "__aeabi_dcmplt", "__adddf3", "__extendsfdf2", "__ieee754_exp"]
+    clean = ["expf", "tanhf", "fabsf", "sqrtf", "powf", "__aeabi_fmul", "__aeabi_f2iz", "__aeabi_uidiv",
+             "__ieee754_expf", "__kernel_sinf", "memcpy", "demo_step", "expm1f"]
+    assert target.double_precision_symbols(flagged + clean) == sorted(flagged)
+
+
+def test_stack_usage_from_su_and_callgraph(tmp_path):
+    su = tmp_path / "a.su"
+    su.write_text("a.c:1:6:root\t24\tstatic\na.c:9:13:helper\t40\tstatic\na.c:20:6:leaf\t8\tstatic\n")
+    graph = {"root": {"helper", "leaf", "libfn"}, "helper": {"leaf"}}
+    report = target.stack_usage_report([su], graph, root="root")
+    assert report.total == 24 + 40 + 8
+    assert report.path == ["root", "helper", "leaf"]
+    assert report.unknown == ["libfn"]
+    assert target.stack_usage([su], graph, root="root", extra_frames={"libfn": 100}) == 124
+    with pytest.raises(ValueError, match="recursion"):
+        target.stack_usage([su], {"root": {"helper"}, "helper": {"root"}}, root="root")
+
+
+# ------------------------------------------------------------- cross build
+
+
+def test_strict_compile_is_warning_free_and_single_precision(step_obj):
+    # compile_object raises on any diagnostic, so reaching here means clean.
+    assert step_obj.exists()
+    undefined = target.undefined_symbols(step_obj)
+    assert {"expf", "tanhf"} <= set(undefined)
+    assert target.double_precision_symbols(undefined) == []
+
+
+def test_double_promoting_variant_is_caught(src_dir):
+    with pytest.raises(target.ToolchainError, match="double-promotion"):
+        target.compile_object(src_dir / "double_step.c", src_dir / "obj_strict", [src_dir])
+    # Even with warnings silenced, the symbol check catches it.
+    obj = target.compile_object(src_dir / "double_step.c", src_dir / "obj_sloppy", [src_dir], extra_flags=("-w",))
+    flagged = target.double_precision_symbols(target.undefined_symbols(obj))
+    assert "exp" in flagged
+    assert "__aeabi_f2d" in flagged
+    assert any(s.startswith("__aeabi_dmul") for s in flagged)
+
+
+def test_firmware_links_without_double_code(firmware):
+    assert firmware.exists()
+    symbols = target.defined_symbols(firmware)
+    assert {"Reset_Handler", "vector_table", "demo_step", "expf", "tanhf"} <= set(symbols)
+    assert target.double_precision_symbols(symbols) == []
+
+
+def test_qemu_runs_vectors_and_matches_numpy(firmware):
+    x = _inputs()
+    rc, out = target.run_qemu(firmware, target.encode_f32_lines(x), timeout=60)
+    got = target.decode_f32_lines(out)
+    assert rc == (40 + len(x)) % 256
+    assert got.shape == (len(x), 3)
+    ref = _reference(x)
+    err = np.abs(got.astype(np.float64) - ref.astype(np.float64))
+    tol = _tolerance(ref)
+    bad = np.argwhere(err > tol)
+    assert bad.size == 0, f"first mismatches (row, col): {bad[:5].tolist()} got {got[tuple(bad[0])]}"
+
+
+def test_firmware_exit_code_comes_back(firmware):
+    rc, out = target.run_qemu(firmware, b"", timeout=30)
+    assert (rc, out) == (40, b"")
+    rc, _ = target.run_qemu(firmware, target.encode_f32_lines(_inputs(3)[:3]), timeout=30)
+    assert rc == 43
+
+
+def test_section_sizes_are_sane(step_obj, firmware):
+    obj = target.section_sizes(step_obj)
+    assert 16 <= obj[".text"] <= 512
+    assert obj[".data"] == obj[".bss"] == 0
+    elf = target.section_sizes(firmware)
+    assert 1024 <= elf[".text"] <= 64 * 1024
+    assert elf[".data"] < 4096 and elf[".bss"] < 64 * 1024
+    libm = target.libm_functions_with_sizes(firmware, ["expf", "tanhf", "exp"])
+    assert set(libm) == {"expf", "tanhf"}
+    assert all(0 < size < 4096 for size in libm.values())
+
+
+def test_stack_usage_is_parsed(step_obj, firmware):
+    su = [step_obj.with_suffix(".su")]
+    assert su[0].exists()
+    own = target.stack_usage(su, callgraph={}, root="demo_step")
+    assert 0 < own <= 64
+    if target.supports_callgraph_info():
+        report = target.stack_usage_report(su, root="demo_step")
+        assert report.unknown == ["expf", "tanhf"]  # libm ships without .su
+    full = target.stack_usage_report(su, root="demo_step", elf=firmware)
+    assert full.unknown == [] or not target.supports_callgraph_info()
+    assert own < full.total <= 512
+
+
+def test_instruction_count_per_call(firmware):
+    x = _inputs(4)[:4]
+    counts = target.count_instructions_qemu(firmware, "demo_step", target.encode_f32_lines(x))
+    assert len(counts) == len(x)
+    assert all(15 < c < 2000 for c in counts)
+    assert counts == target.count_instructions_qemu(firmware, "demo_step", target.encode_f32_lines(x))
+
+
+def test_instruction_count_agrees_with_icount_systick(src_dir, step_obj):
+    main_obj = target.compile_object(src_dir / "systick_main.c", src_dir / "obj", [src_dir])
+    elf = target.link_firmware([step_obj, main_obj], src_dir / "fw_tick" / "tick.elf", [src_dir])
+    rc, out = target.run_qemu(elf, timeout=60, extra_args=["-icount", "shift=0"])
+    assert rc == 0
+    t0, t1 = (int(tok, 16) for tok in out.split())
+    per_call_from_ticks = (t0 - t1) * 40 / 1000  # SysTick counts down
+    counts = target.count_instructions_qemu(elf, "demo_step", timeout=60)
+    assert len(counts) == 1000 and len(set(counts)) == 1  # same input every call
+    traced = counts[0]
+    # the loop adds a few caller instructions (bl, vstr, counter, branch)
+    assert traced <= per_call_from_ticks <= traced + 12
+
+
+ECHO_MAIN_C = r"""
+#include <stdint.h>
+#include <stdio.h>
+#include "harness_io.h"
+
+int main(void)
+{
+    uint64_t w64[4];
+    uint32_t w32[4];
+    int n64 = hio_read_u64_line(stdin, w64, 4u);
+    int n32 = hio_read_u32_line(stdin, w32, 4u);
+    int bad = hio_read_u32_line(stdin, w32, 4u); /* overlong token -> -1 */
+
+    if (n64 < 0 || n32 < 0) {
+        return 3;
+    }
+    hio_write_u64_line(stdout, w64, (size_t)n64);
+    hio_write_u32_line(stdout, w32, (size_t)n32);
+    return bad == -1 ? 0 : 4;
+}
+"""
+
+
+def test_harness_io_hex_words_round_trip(tmp_path, toolchain):
+    src = tmp_path / "echo.c"
+    src.write_text(ECHO_MAIN_C)
+    elf = target.link_firmware([src], tmp_path / "echo.elf")
+    stdin = b"0123456789ABCDEF 1 fffffffffffffffe\nDEADbeef 7 0\n123456789\n"
+    rc, out = target.run_qemu(elf, stdin, timeout=30)
+    assert rc == 0
+    assert out == b"0123456789abcdef 0000000000000001 fffffffffffffffe\ndeadbeef 00000007 00000000\n"
