@@ -1,0 +1,1 @@
+"""piezoctl.codegen: codegen stage of the piezoctl pipeline."""

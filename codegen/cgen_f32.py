@@ -1,0 +1,187 @@
+"""Post-processing of CasADi-generated C into firmware-grade kernels.
+
+CasADi's ``casadi_real='float'`` changes only a typedef: literals stay double
+(``5.0000000000000000e-01``) and libm calls stay double (``exp``, ``tanh``,
+``fabs``), which on a Cortex-M4F links soft-double code (paper-notes, "Facts
+about the tools").  This module rewrites the dumped source:
+
+* float kernels: every floating literal gets an ``f`` suffix, every libm call
+  is mapped to its ``f`` variant; an unknown libm-looking call is an error
+  (never silently left double);
+* both precisions: the per-read ``arg[i]? arg[i][j] : 0`` and per-write
+  ``if (res[i]!=0)`` null tests are removed (the wrapper always passes every
+  pointer), helper functions become ``static``, unused kernel parameters are
+  cast to void (-Wextra), and only the parts the wrapper needs are kept:
+  the kernel, ``<fn>_work``, ``<fn>_casadi_real_size``/``_int_size``.
+
+The rewrite is textual but checked: :func:`audit` scans the result and
+raises if any double literal or double libm call survives in a float kernel.
+"""
+from __future__ import annotations
+
+import re
+
+#: double libm name -> float variant (C99 <math.h>)
+LIBM_F32 = {
+    "exp": "expf", "log": "logf", "sqrt": "sqrtf", "tanh": "tanhf", "sinh": "sinhf",
+    "cosh": "coshf", "sin": "sinf", "cos": "cosf", "tan": "tanf", "atan": "atanf",
+    "atan2": "atan2f", "asin": "asinf", "acos": "acosf", "fabs": "fabsf", "fmin": "fminf",
+    "fmax": "fmaxf", "pow": "powf", "floor": "floorf", "ceil": "ceilf", "fmod": "fmodf",
+    "erf": "erff", "log1p": "log1pf", "expm1": "expm1f", "copysign": "copysignf",
+}
+
+# A C floating literal as CasADi prints it: "1.", "0.5", "5.0000000000000000e-01", "1e-06".
+# Integers (array indices, sizes) have neither '.' nor an exponent and are not touched.
+_FLOAT_LIT = re.compile(r"(?<![\w.])(\d+\.\d*(?:[eE][+-]?\d+)?|\d+[eE][+-]?\d+)(?![\w.])")
+_CALL = re.compile(r"(?<![\w.])([A-Za-z_]\w*)\s*\(")
+_NULL_READ = re.compile(r"arg\[(\d+)\]\? arg\[\1\]\[(\d+)\] : 0")
+_NULL_WRITE = re.compile(r"if \(res\[(\d+)\]!=0\) ")
+# CasADi tests a real for truth ("(c?x:0)", "(!c)"), which -Wfloat-equal rejects.
+# "!(c>=0 && c<=0)" is c != 0 exactly, NaN included (NaN is true, as in C).
+_TRUTH = re.compile(r"\((a\d+)\?")
+_NOT = re.compile(r"\(!(a\d+)\)")
+_LOGIC = re.compile(r"\((a\d+)(&&|\|\|)(a\d+)\)")
+
+
+class CodegenError(RuntimeError):
+    """The CasADi output did not have the expected shape."""
+
+
+def _chunks(src: str) -> list[str]:
+    """Top-level pieces of a CasADi dump (CasADi separates them by blank lines)."""
+    return [c for c in src.split("\n\n") if c.strip()]
+
+
+def _keep(chunk: str, name: str) -> bool:
+    """Keep helpers, the kernel, <fn> entry, work sizes and the size probes; drop the rest."""
+    body = chunk.lstrip()
+    if body.startswith("/* This file was automatically generated"):
+        return False  # our own stamp replaces it
+    if body.startswith("#ifdef __cplusplus") or body.startswith("#ifndef casadi_real") \
+            or body.startswith("#ifndef casadi_int") or body.startswith("/* Symbol visibility"):
+        return False  # the wrapper defines casadi_real/int and the guards
+    if re.search(r"static const casadi_int casadi_s\d+\[", body):
+        return False  # sparsity patterns: only used by the dropped query functions
+    drops = ("_checkout(", "_release(", "_incref(", "_decref(", "_n_in(", "_n_out(", "_default_in(",
+             "_name_in(", "_name_out(", "_sparsity_in(", "_sparsity_out(", "_work_bytes(")
+    if any(f"{name}{d}" in body for d in drops):
+        return False
+    if "} /* extern \"C\" */" in body:
+        return False
+    return True
+
+
+def _strip_config_block(chunk: str, name: str) -> str:
+    """The config chunk holds casadi_version + size probes; keep only the size probes."""
+    if f"{name}_casadi_version(" not in chunk:
+        return chunk
+    lines = [ln for ln in chunk.splitlines() if "_casadi_int_size" in ln or "_casadi_real_size" in ln]
+    if len(lines) != 2:
+        raise CodegenError("CasADi size probes not found")
+    return "/* ABI probes: the host loader refuses a library whose real/int size differ */\n" + "\n".join(lines)
+
+
+def _static_helpers(chunk: str) -> str:
+    # "casadi_real casadi_fmax(casadi_real x, ...) {" -> static, and C99-only body
+    chunk = re.sub(r"^casadi_real (casadi_\w+)\(", r"static casadi_real \1(", chunk, flags=re.M)
+    # drop the pre-C99 fallback branches: this code is C99 by contract
+    return re.sub(r"/\* Pre-c99 compatibility \*/\n#if __STDC_VERSION__ < 199901L\n.*?\n#else\n(.*?)\n#endif",
+                  r"\1", chunk, flags=re.S)
+
+
+def _void_unused(chunk: str) -> str:
+    """casadi_f0(arg, res, iw, w, mem): iw, w, mem unused when the tape uses locals."""
+    m = re.match(r"(/\*.*?\*/\n)?(static int casadi_f\d+\(.*?\) \{\n)", chunk, flags=re.S)
+    if not m:
+        if re.search(r"CASADI_SYMBOL_EXPORT int \w+\(const casadi_real\*\* arg.*?\)\{", chunk):
+            return chunk  # the exported entry forwards every argument
+        return chunk
+    body = chunk[m.end():]
+    uses = [v for v in ("iw", "w", "mem") if not re.search(rf"(?<![\w\[]){v}(?![\w\]])", body)]
+    voids = "".join(f"  (void){v};\n" for v in uses)
+    return chunk[:m.end()] + voids + body
+
+
+def postprocess(src: str, name: str, real: str) -> str:
+    """Firmware kernel C from a CasADi ``CodeGenerator.dump()`` of function *name*."""
+    out = []
+    for chunk in _chunks(src):
+        if not _keep(chunk, name):
+            continue
+        chunk = _strip_config_block(chunk, name)
+        chunk = _static_helpers(chunk)
+        chunk = _void_unused(chunk)
+        chunk = _NULL_READ.sub(r"arg[\1][\2]", chunk)
+        chunk = _NULL_WRITE.sub("", chunk)
+        chunk = _LOGIC.sub(r"(!(\1>=0 && \1<=0) \2 !(\3>=0 && \3<=0))", chunk)
+        chunk = _TRUTH.sub(r"(!(\1>=0 && \1<=0)?", chunk)
+        chunk = _NOT.sub(r"(\1>=0 && \1<=0)", chunk)
+        out.append(chunk)
+    text = "\n\n".join(out) + "\n"
+    if real == "float":
+        text = to_float32(text)
+        audit_float32(text)
+    return text
+
+
+def _code_only(text: str) -> str:
+    """Text with comments and preprocessor lines removed (what the compiler reads as code)."""
+    text = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
+    return "\n".join(ln for ln in text.splitlines() if not ln.lstrip().startswith("#"))
+
+
+def to_float32(text: str) -> str:
+    """Suffix every floating literal with f and map libm calls to their float variants."""
+    def lit(m):
+        return m.group(1) + "f"
+
+    def call(m):
+        fn = m.group(1)
+        return LIBM_F32.get(fn, fn) + "("
+
+    parts = re.split(r"(/\*.*?\*/)", text, flags=re.S)  # leave comments alone
+    for i in range(0, len(parts), 2):
+        lines = parts[i].split("\n")
+        for j, ln in enumerate(lines):
+            if ln.lstrip().startswith("#"):
+                continue
+            ln = _FLOAT_LIT.sub(lit, ln)
+            lines[j] = _CALL.sub(call, ln)
+        parts[i] = "\n".join(lines)
+    return "".join(parts)
+
+
+def audit_float32(text: str) -> None:
+    """Raise CodegenError if a double literal or a double libm call survived."""
+    code = _code_only(text)
+    bad_lit = [m.group(0) for m in _FLOAT_LIT.finditer(code)
+               if not code[m.end():m.end() + 1] == "f"]
+    if bad_lit:
+        raise CodegenError(f"double literals left in float kernel: {bad_lit[:5]}")
+    bad_call = sorted({m.group(1) for m in _CALL.finditer(code) if m.group(1) in LIBM_F32})
+    if bad_call:
+        raise CodegenError(f"double libm calls left in float kernel: {bad_call}")
+    known = set(LIBM_F32.values()) | {"sizeof", "if", "return", "switch", "for", "while",
+                                     "isfinite"}  # isfinite: type-generic macro, no promotion
+    calls = {m.group(1) for m in _CALL.finditer(code)}
+    unknown = sorted(c for c in calls if c not in known and not c.startswith("casadi_")
+                     and not c.startswith("piezo_") and c not in ("int",))
+    if unknown:
+        raise CodegenError(f"unexpected calls in float kernel (map them in LIBM_F32): {unknown}")
+
+
+def work_sizes(src: str, name: str) -> dict:
+    """sz_arg, sz_res, sz_iw, sz_w as printed in the dump's ``<name>_work`` function."""
+    m = re.search(rf"int {name}_work\(.*?\{{(.*?)return 0;", src, flags=re.S)
+    if not m:
+        raise CodegenError(f"{name}_work not found in CasADi output")
+    sizes = dict(re.findall(r"if \((sz_\w+)\) \*\1 = (\d+);", m.group(1)))
+    if set(sizes) != {"sz_arg", "sz_res", "sz_iw", "sz_w"}:
+        raise CodegenError(f"{name}_work: unexpected body {m.group(1)!r}")
+    return {k: int(v) for k, v in sizes.items()}
+
+
+def libm_calls(text: str) -> list[str]:
+    """libm functions the (post-processed) code calls, sorted."""
+    allm = set(LIBM_F32) | set(LIBM_F32.values())
+    return sorted({m.group(1) for m in _CALL.finditer(_code_only(text)) if m.group(1) in allm})

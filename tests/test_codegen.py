@@ -1,0 +1,216 @@
+"""piezoctl generate: determinism, --check, stamps, C hygiene (warnings, libm, globals), loaders."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import piezoctl
+from piezoctl.cli import main
+from piezoctl.codegen import cgen_f32, host, loader
+from piezoctl.codegen import generate as g
+from piezoctl.config import config_hash
+
+REPO = Path(__file__).resolve().parents[1]
+DOUBLE_LIBM = set(cgen_f32.LIBM_F32)  # exp, tanh, fabs, fmin, ... (double names)
+
+
+@pytest.fixture(scope="module")
+def tree(tmp_path_factory):
+    out = tmp_path_factory.mktemp("g") / "generated"
+    assert main(["generate", "--out", str(out)]) == 0
+    return out
+
+
+def need(tool):
+    if not host.have(tool):
+        pytest.skip(f"{tool} not on PATH (Debian package: {'cppcheck' if tool == 'cppcheck' else tool})")
+
+
+def test_deterministic_and_check(tree, tmp_path, capsys):
+    again = tmp_path / "again"
+    assert main(["generate", "--out", str(again)]) == 0
+    assert g.existing_tree(tree) == g.existing_tree(again)
+    t = time.perf_counter()
+    assert main(["generate", "--check", "--out", str(tree)]) == 0
+    assert time.perf_counter() - t < 45
+    (again / "c" / "piezo_ctrl_f32.c").write_text("stale\n")
+    (again / "extra.txt").write_text("x\n")
+    capsys.readouterr()
+    assert main(["generate", "--check", "--out", str(again)]) == 1
+    err = capsys.readouterr().err
+    assert "c/piezo_ctrl_f32.c (differs)" in err and "extra.txt (not generated)" in err
+
+
+def test_committed_tree_is_current():
+    """CI: generated/ in the repo must equal what the generator writes now."""
+    if not (REPO / "generated" / "c").is_dir():
+        pytest.skip("generated/ has not been generated in this checkout yet")
+    assert main(["generate", "--check", "--out", str(REPO / "generated")]) == 0
+
+
+def test_stamps(tree):
+    cfg = piezoctl.load_config()
+    want = g.stamp(cfg)
+    assert config_hash(cfg) in want and ca.__version__ in want and piezoctl.__version__ in want
+    for p in tree.rglob("*"):
+        if p.is_file():
+            text = p.read_text(encoding="utf-8")
+            assert want in text, f"{p.name} lacks the stamp"
+            assert not re.search(r"20\d\d-\d\d-\d\d", text), f"{p.name} stamps a date"
+
+
+def test_bad_config_writes_nothing(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(piezoctl.config.dump_toml(piezoctl.load_config()).replace("k_pd = 50.0", "k_pd = -1.0"))
+    out = tmp_path / "out"
+    assert main(["generate", "--config", str(bad), "--out", str(out)]) == 2
+    assert "gains.k_pd" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_precision_float_only(tmp_path):
+    out = tmp_path / "f"
+    assert main(["generate", "--precision", "float", "--out", str(out)]) == 0
+    assert (out / "c" / "piezo_ctrl_f32.c").exists() and not (out / "c" / "piezo_ctrl_f64.c").exists()
+    assert "#define PIEZO_CTRL_HAVE_F64 0" in (out / "c" / "piezo_ctrl.h").read_text()
+
+
+def test_float_source_audit(tree):
+    """Every literal carries f, only float libm names are called, casadi_int is int."""
+    for name in ("piezo_ctrl_f32.c", "piezo_plant_f32.c"):
+        text = (tree / "c" / name).read_text()
+        cgen_f32.audit_float32(text)
+        assert not (set(cgen_f32.libm_calls(text)) & DOUBLE_LIBM)
+        assert "#define casadi_int int" in text
+        assert "ffast-math" not in text or "Never" in text
+
+
+@pytest.mark.parametrize("prec", ["float", "double"])
+def test_strict_build_and_symbols(tree, tmp_path, prec):
+    need(host.CC)
+    sfx = host.SFX[prec]
+    for stem in ("piezo_ctrl", "piezo_plant"):
+        src = tree / "c" / f"{stem}_{sfx}.c"
+        obj = tmp_path / f"{stem}.o"
+        # only -I generated/c: each file compiles on its own
+        host.run([host.CC, *host.warning_flags(prec), "-O2", f"-I{tree / 'c'}", "-c", src, "-o", obj],
+                 f"compile {src.name}")
+        syms = subprocess.run(["nm", str(obj)], capture_output=True, text=True, check=True).stdout
+        mutable = [ln for ln in syms.splitlines() if re.match(r"\S*\s+[BbDdCcGgSs] ", ln)]
+        assert not mutable, f"mutable globals in {src.name}: {mutable}"
+        undef = set(subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True,
+                                   check=True).stdout.split()) - {"U"}
+        if prec == "float":
+            assert not (undef & DOUBLE_LIBM), f"{src.name} calls double libm: {undef & DOUBLE_LIBM}"
+
+
+def test_cxx_header(tree):
+    need("g++")
+    host.run(["g++", "-std=c++11", "-Wall", "-Wextra", "-Werror", "-x", "c++", "-fsyntax-only",
+              f"-I{tree / 'c'}", tree / "c" / "piezo_ctrl.h"], "g++ header")
+
+
+def test_cppcheck(tree):
+    need("cppcheck")
+    proc = subprocess.run(["cppcheck", "--enable=warning,portability", "--error-exitcode=1", "-q",
+                           f"-I{tree / 'c'}", str(tree / "c")], capture_output=True, text=True)
+    assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr
+
+
+def test_python_model_loads_without_symbolic(tree):
+    """The serialized functions equal the symbolic ones (run in a process that never imports symbolic/)."""
+    code = ("import sys, json; sys.path.insert(0, sys.argv[1]); import piezo_model; m = piezo_model.load();"
+            "r = m.functions['controller_step'](m.x0['x_ctrl'], [0.1, 0.2], [0.3, 0.1, 0.0], m.p_ctrl);"
+            "print(json.dumps([float(v) for v in r[0].full().ravel()]));"
+            "print('symbolic' in ' '.join(sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code, str(tree / "python")], capture_output=True, text=True,
+                         check=True).stdout.split("\n")
+    M = piezoctl.build_model(piezoctl.load_config())
+    ref = np.array(M.functions["controller_step"](M.x0("x_ctrl"), [0.1, 0.2], [0.3, 0.1, 0.0], M.p_ctrl)[0]).ravel()
+    np.testing.assert_array_equal(np.array(eval(out[0])), ref)
+    assert out[1] == "False"
+
+
+def test_loader_refuses_size_mismatch(tree):
+    need(host.CC)
+    lib64 = host.shared_lib(tree, "double")
+    with pytest.raises(loader.LoaderError, match="casadi_real is 8 bytes, expected 4"):
+        # the f64 library has no _f32 probe: rename-free check via a library built as double but read as float
+        h = loader.HostLib.__new__(loader.HostLib)
+        h.ct, h.np, _, h.sfx = loader._CT["double"]
+        h.precision = "float"
+        import ctypes
+        h.lib = ctypes.CDLL(str(lib64))
+        h._check_abi(4)
+    with pytest.raises(loader.LoaderError, match="not exported"):
+        loader.HostLib(lib64, "float", tree)  # f64 library opened as float: no _f32 probes
+
+
+SAN_HARNESS = r"""
+#include <math.h>
+#include <stdio.h>
+#include "piezo_ctrl.h"
+#include "piezo_plant.h"
+/* Closed loop of two instances per precision, error paths, under ASan/UBSan. */
+static const double PP[PIEZO_PLANT_NP] = PLANT_P;
+#define RUN(SFX, SFXU, REAL)                                                                 \
+static int run_##SFX(void) {                                                           \
+    piezo_ctrl_instance_##SFX A, B;                                                    \
+    piezo_ctrl_params_##SFX P = PIEZO_CTRL_PARAMS_DEFAULT_##SFXU;                     \
+    piezo_ctrl_out_##SFX o;                                                            \
+    REAL xp[PIEZO_PLANT_NX] = {0, 0, 0}, xn[PIEZO_PLANT_NX], pp[PIEZO_PLANT_NP];       \
+    REAL meas[2], ref[3], v0, nanv = (REAL)NAN;                                        \
+    int i, k;                                                                          \
+    for (i = 0; i < PIEZO_PLANT_NP; ++i) pp[i] = (REAL)PP[i];                          \
+    if (piezo_ctrl_init_##SFX(&A, &P) || piezo_ctrl_init_##SFX(&B, &P)) return 1;       \
+    for (k = 0; k < 3000; ++k) {                                                       \
+        REAL t = (REAL)k * P.Ts;                                                       \
+        ref[0] = (REAL)(3.0 * sin(0.6283185307179586 * (double)t));                    \
+        ref[1] = (REAL)(1.884955592153876 * cos(0.6283185307179586 * (double)t));      \
+        ref[2] = (REAL)(-1.1843525281307283 * sin(0.6283185307179586 * (double)t));    \
+        meas[0] = xp[0]; meas[1] = xp[1];                                              \
+        v0 = piezo_ctrl_state_##SFX(&A)[PIEZO_CTRL_X_v];                               \
+        if (piezo_ctrl_step_##SFX(&A, meas, ref, &o) != PIEZO_CTRL_OK) return 2;        \
+        if (piezo_ctrl_step_##SFX(&B, meas, ref, &o) != PIEZO_CTRL_OK) return 3;        \
+        piezo_plant_step_##SFX(xp, v0, o.v, P.Ts, pp, xn);                             \
+        for (i = 0; i < PIEZO_PLANT_NX; ++i) xp[i] = xn[i];                            \
+    }                                                                                  \
+    for (i = 0; i < PIEZO_CTRL_NX; ++i)                                                \
+        if (!(piezo_ctrl_state_##SFX(&A)[i] >= piezo_ctrl_state_##SFX(&B)[i] &&        \
+              piezo_ctrl_state_##SFX(&A)[i] <= piezo_ctrl_state_##SFX(&B)[i])) return 4; \
+    meas[0] = nanv;                                                                    \
+    if (piezo_ctrl_step_##SFX(&A, meas, ref, &o) != PIEZO_CTRL_ERR_NONFINITE_INPUT) return 5; \
+    if (piezo_ctrl_step_##SFX(0, meas, ref, &o) != PIEZO_CTRL_ERR_NULL) return 6;       \
+    P.Ts = (REAL)1.0;                                                                  \
+    if (piezo_ctrl_init_##SFX(&A, &P) != PIEZO_CTRL_ERR_PARAM_TS) return 7;            \
+    if (piezo_ctrl_reset_##SFX(&B) != PIEZO_CTRL_OK) return 8;                         \
+    return 0;                                                                          \
+}
+RUN(f32, F32, float)
+RUN(f64, F64, double)
+int main(void) { int a = run_f32(), b = run_f64(); printf("%d %d\n", a, b); return a || b; }
+"""
+
+
+def test_sanitizers(tree, tmp_path):
+    need(host.CC)
+    M = piezoctl.build_model(piezoctl.load_config())
+    src = tmp_path / "san.c"
+    src.write_text(SAN_HARNESS.replace("PLANT_P", "{" + ", ".join(repr(float(v)) for v in M.p_plant) + "}"))
+    c = tree / "c"
+    exe = tmp_path / "san"
+    srcs = [src] + [c / f"{s}_{p}.c" for s in ("piezo_ctrl", "piezo_plant") for p in ("f32", "f64")]
+    host.run([host.CC, "-std=c99", "-Wall", "-Wextra", "-Werror", "-O1", *host.SANITIZE, f"-I{c}",
+              *srcs, "-o", exe, "-lm"], "sanitizer build")
+    env = dict(os.environ, ASAN_OPTIONS="detect_leaks=1:abort_on_error=1", UBSAN_OPTIONS="halt_on_error=1")
+    proc = subprocess.run([str(exe)], capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "0 0", proc.stdout + proc.stderr
+    assert "runtime error" not in proc.stderr and "ERROR: AddressSanitizer" not in proc.stderr
