@@ -30,9 +30,9 @@ HANDLERS: dict[str, str] = {
     "check-gains": "piezoctl.verify.cli:cmd_check_gains",
     "tune": "piezoctl.verify.cli:cmd_tune",
     "stability": "piezoctl.verify.cli:cmd_stability",
-    "build": "piezoctl.codegen.cli:cmd_build",
-    "pil": "piezoctl.codegen.cli:cmd_pil",
-    "report": "piezoctl.codegen.cli:cmd_report",
+    "build": "piezoctl.codegen.target_cli:cmd_build",
+    "pil": "piezoctl.codegen.target_cli:cmd_pil",
+    "report": "piezoctl.codegen.target_cli:cmd_report",
 }
 
 _SUMMARY = {
@@ -141,6 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="number of test vectors (default: 100)")
 
     p = add("report")
+    _add_config(p)
     p.add_argument("--target", choices=("cortex-m4f",), required=True)
     p.add_argument("--out", metavar="DIR", default="./piezoctl-out",
                    help="output directory (default: ./piezoctl-out)")

@@ -1,0 +1,289 @@
+"""Cortex-M4F resource report: code size, libm, stack, symbols, cost per step.
+
+``measure(cfg, work_dir)`` builds the generated float C for the target (the
+same strict flags and firmware as ``piezoctl pil``) and measures everything
+issue 5 asks for; ``write_report`` renders target.md + target.json.
+
+Cost per step: QEMU has no cycle model, so the exact number of executed
+instructions of ``piezo_ctrl_step_f32`` (callees included) is counted with the
+exec-trace method of ``target.count_instructions_qemu`` on vectors from the
+default closed loop, and converted to an upper-estimate cycle count by
+charging each traced instruction its Cortex-M4 TRM timing (``CYCLES``); the
+derived CPI is stated in the report.
+"""
+from __future__ import annotations
+
+import bisect
+import json
+import os
+import tempfile
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from . import pil, target
+
+STEP = "piezo_ctrl_step_f32"
+CLOCK_HZ = 168e6        #: STM32F4-class Cortex-M4F
+CPU_SHARE = 0.5         #: share of the CPU given to the controller
+#: Cycles per instruction class, Cortex-M4F with zero-wait-state memory, from
+#: the Cortex-M4 TRM (r0p1, tables 3-1 and 7-1), each at the upper end of
+#: its range, so the derived cycle count is an upper estimate: no pipelining
+#: of back-to-back loads (2 each), taken branch 1 + P with P = 3 (pipeline
+#: refill), untaken 1, LDM/STM/PUSH/POP/VPUSH/VPOP 1 + N registers (+P with
+#: pc), VMLA/VFMA 3, VDIV/VSQRT 14, SDIV/UDIV 12, everything else 1.
+BRANCH_REFILL = 3
+CYCLES = {"load": 2, "store": 2, "multi": None, "fp_mac": 3, "fp_div": 14, "int_div": 12, "other": 1}
+#: Fallback CPI if no instruction mix can be traced (stated in the report).
+ASSUMED_CPI = 1.5
+GOALS = {"flash_bytes": 8 * 1024, "stack_bytes": 512, "rate_hz": 20e3}
+N_COUNT_VECTORS = 6     #: trace is ~70 B per instruction: a few vectors only
+
+
+@dataclass
+class TargetReport:
+    controller_object: dict            # section -> bytes (piezo_ctrl_f32.o alone)
+    firmware: dict                     # section -> bytes (linked PIL firmware)
+    libm: dict                         # function -> bytes (pulled in by the controller)
+    flash_bytes: int                   # controller .text+.rodata+.data + libm
+    stack_bytes: int                   # worst case of piezo_ctrl_step_f32
+    stack_path: list
+    stack_unknown: list
+    external_symbols: list             # nm -u of the controller object
+    double_symbols_object: list        # must be empty
+    double_symbols_firmware: list      # must be empty
+    instructions: list                 # per traced call
+    cycles: list                       # upper-estimate cycles per traced call (CYCLES table)
+    cpi: float                         # derived: cycles / instructions of the worst call
+    clock_hz: float
+    cpu_share: float
+    max_rate_hz: float                 # from the worst traced call
+    goals: dict = field(default_factory=dict)
+
+    @property
+    def double_free(self) -> bool:
+        return not self.double_symbols_object and not self.double_symbols_firmware
+
+
+def library_closure(elf: Path, roots) -> dict[str, int]:
+    """Code bytes of every library function reachable from ``roots`` (the
+    controller's external calls), following calls in the disassembly."""
+    _, calls = target.elf_stack_frames(elf)
+    sizes = {name: size for _, size, kind, name in target._sized_symbols(elf) if kind in "Tt"}
+    seen, todo = set(), [r for r in roots if r in sizes]
+    while todo:
+        fn = todo.pop()
+        if fn in seen:
+            continue
+        seen.add(fn)
+        todo += [c for c in calls.get(fn, ()) if c in sizes and c not in seen]
+    return {fn: sizes[fn] for fn in sorted(seen)}
+
+
+def double_symbols(obj: Path, elf: Path | None = None) -> tuple[list, list]:
+    """The no-double check: double-precision symbols the controller object
+    needs (nm -u) and those defined in the linked ELF. Both must be empty."""
+    in_obj = target.double_precision_symbols(target.undefined_symbols(obj))
+    in_elf = target.double_precision_symbols(target.defined_symbols(elf)) if elf is not None else []
+    return in_obj, in_elf
+
+
+def count_vectors(S: pil.Setup, n: int = N_COUNT_VECTORS) -> pil.Vectors:
+    """Closed-loop states spread over the default scenario (typical steps)."""
+    x, meas, ref = pil._trajectory_samples(S, 2000)
+    idx = np.linspace(1, len(x) - 1, n).astype(int)
+    return pil.Vectors(x[idx], meas[idx], ref[idx], ["closed-loop trajectory"] * n)
+
+
+def _disassembly(elf: Path) -> dict[int, tuple[str, str, int]]:
+    """address -> (mnemonic, operands, size in bytes) of every instruction."""
+    out = target._run([target.OBJDUMP, "-d", "--no-show-raw-insn", str(elf)], "objdump").stdout
+    rows = []
+    for line in out.splitlines():
+        parts = line.split("\t")
+        if len(parts) >= 2 and parts[0].strip().endswith(":") and parts[0].startswith(" "):
+            try:
+                addr = int(parts[0].strip()[:-1], 16)
+            except ValueError:
+                continue
+            rows.append((addr, parts[1].strip(), parts[2].strip() if len(parts) > 2 else ""))
+    table = {}
+    for (a, m, o), nxt in zip(rows, rows[1:] + [(rows[-1][0] + 2, "", "")]):
+        table[a] = (m, o, max(min(nxt[0] - a, 4), 2))
+    return table
+
+
+def _cycles(mnemonic: str, operands: str, taken: bool) -> int:
+    """Upper-estimate cycles of one executed instruction (see CYCLES)."""
+    m = mnemonic.split(".")[0].lower()
+    base = m.rstrip("s") if m not in ("vabs", "vmrs", "ands", "bics", "orrs", "lsls") else m
+    if m in ("push", "pop", "ldm", "ldmia", "stm", "stmia", "stmdb", "vpush", "vpop", "vldmia", "vstmia", "vldm", "vstm"):
+        regs = operands[operands.find("{") + 1:operands.find("}")]
+        n = sum(int(r.split("-")[1][1:]) - int(r.split("-")[0].strip()[1:]) + 1 if "-" in r else 1
+                for r in regs.split(",") if r.strip())
+        return 1 + n + (BRANCH_REFILL if "pc" in regs else 0)
+    if m.startswith("ldr") or m.startswith("vldr"):
+        return CYCLES["load"] + (BRANCH_REFILL if operands.startswith("pc") else 0)
+    if m.startswith("str") or m.startswith("vstr"):
+        return CYCLES["store"]
+    if m in ("vmla", "vmls", "vfma", "vfms", "vnmla", "vnmls", "vfnma", "vfnms"):
+        return CYCLES["fp_mac"]
+    if m in ("vdiv", "vsqrt"):
+        return CYCLES["fp_div"]
+    if m in ("sdiv", "udiv"):
+        return CYCLES["int_div"]
+    if base in ("b", "bl", "bx", "blx", "cbz", "cbnz") or m.startswith("b") and len(m) <= 4 and m not in ("bic", "bics", "bfi", "bfc"):
+        return 1 + (BRANCH_REFILL if taken else 0)
+    return CYCLES["other"]
+
+
+def traced_cycles(elf: Path, stdin: bytes, func: str = STEP) -> list[int]:
+    """Upper-estimate cycles of each call of func, from the exec trace's PCs
+    (same method and call delimitation as target.count_instructions_qemu)."""
+    starts, funcs = target._function_table(elf)
+    entry = next(a for a, _, name in funcs if name == func)
+    dis = _disassembly(elf)
+
+    def owner(pc):
+        i = bisect.bisect_right(starts, pc) - 1
+        return i if i >= 0 and pc < funcs[i][0] + max(funcs[i][1], 1) else -1
+
+    with tempfile.TemporaryDirectory() as tmp:
+        log = Path(tmp) / "exec.log"
+        target.run_qemu(elf, stdin, timeout=120,
+                        extra_args=[*target._one_insn_per_tb_args(), "-d", "exec,nochain", "-D", str(log)])
+        pcs = [int(m.group(1), 16) for m in map(target._TRACE_PC.match, log.open()) if m]
+    calls, cur, caller, prev = [], None, -1, None
+    for pc, nxt in zip(pcs, pcs[1:] + [None]):
+        if cur is None and pc == entry and prev is not None:
+            cur, caller = [], owner(prev)
+        if cur is not None:
+            if owner(pc) == caller:
+                calls.append(sum(cur))
+                cur = None
+            else:
+                m, o, size = dis.get(pc, ("", "", 2))
+                cur.append(_cycles(m, o, nxt is not None and nxt != pc + size))
+        prev = pc
+    return calls
+
+
+def _rate(cycles_per_step: float) -> float:
+    return CPU_SHARE * CLOCK_HZ / cycles_per_step
+
+
+def measure(cfg, work_dir: Path) -> TargetReport:
+    """Build in work_dir and measure (see module docstring)."""
+    work_dir = Path(work_dir)
+    gen_c = pil.render_c(cfg, work_dir / "gen")
+    obj = target.compile_object(gen_c / "piezo_ctrl_f32.c", work_dir / "ctrl_obj", [gen_c])
+    elf = pil.build_pil_firmware(gen_c, work_dir / "build")
+    external = target.undefined_symbols(obj)
+    dbl_obj, dbl_elf = double_symbols(obj, elf)
+    libm = library_closure(elf, external)
+    obj_sizes = target.section_sizes(obj)
+    stack = target.stack_usage_report([obj.with_suffix(".su")], root=STEP, elf=elf)
+    S = pil.setup(cfg)
+    stdin = pil.replay_input(S, count_vectors(S))
+    counts = target.count_instructions_qemu(elf, STEP, stdin)
+    cycles = traced_cycles(elf, stdin)
+    if len(cycles) != len(counts):
+        cycles = [c * ASSUMED_CPI for c in counts]  # stated in the report as the fallback
+    flash = obj_sizes[".text"] + obj_sizes[".rodata"] + obj_sizes[".data"] + sum(libm.values())
+    rep = TargetReport(
+        controller_object=obj_sizes, firmware=target.section_sizes(elf), libm=libm, flash_bytes=flash,
+        stack_bytes=stack.total, stack_path=stack.path, stack_unknown=stack.unknown,
+        external_symbols=external,
+        double_symbols_object=dbl_obj, double_symbols_firmware=dbl_elf,
+        instructions=counts, cycles=cycles, cpi=max(cycles) / max(counts), clock_hz=CLOCK_HZ,
+        cpu_share=CPU_SHARE, max_rate_hz=_rate(max(cycles)))
+    rep.goals = {
+        "flash <= 8 KB (controller + libm)": rep.flash_bytes <= GOALS["flash_bytes"],
+        "stack of one step <= 512 B": rep.stack_bytes <= GOALS["stack_bytes"],
+        ">= 20 kHz at 168 MHz, 50 % CPU": rep.max_rate_hz >= GOALS["rate_hz"],
+        "no double-precision symbol": rep.double_free,
+    }
+    return rep
+
+
+# ---------------------------------------------------------------- rendering
+
+
+def _sizes_row(name: str, s: dict) -> str:
+    return f"| {name} | {s['.text']} | {s['.rodata']} | {s['.data']} | {s['.bss']} |"
+
+
+def render_markdown(rep: TargetReport) -> str:
+    ins = rep.instructions
+    lines = [
+        "# Target report: Cortex-M4F (QEMU mps2-an386)",
+        "",
+        "Built with `arm-none-eabi-gcc " + " ".join(target.M4F_FLAGS) + "` (warning-free: -Werror).",
+        "",
+        "## Sizes (bytes)",
+        "",
+        "| image | .text | .rodata | .data | .bss |",
+        "|---|---|---|---|---|",
+        _sizes_row("controller object `piezo_ctrl_f32.o` alone", rep.controller_object),
+        _sizes_row("linked PIL firmware (controller + plant + harness + newlib-nano)", rep.firmware),
+        "",
+        "Library functions the controller pulls in (call closure from its external symbols):",
+        "",
+        "| function | bytes |",
+        "|---|---|",
+        *[f"| `{k}` | {v} |" for k, v in rep.libm.items()],
+        f"| **controller + libm (flash)** | **{rep.flash_bytes}** |",
+        "",
+        "## Stack",
+        "",
+        f"Worst case of `{STEP}` over its call tree (-fstack-usage, -fcallgraph-info=su; library "
+        f"frames from the disassembly): **{rep.stack_bytes} B** along `{' -> '.join(rep.stack_path)}`"
+        + (f"; no frame data for {rep.stack_unknown}" if rep.stack_unknown else "") + ".",
+        "",
+        "## External symbols",
+        "",
+        "Controller object needs: " + ", ".join(f"`{s}`" for s in rep.external_symbols) + ".",
+        "",
+        f"Double-precision symbols (`__aeabi_d*`, `__aeabi_f2d`, double libm): object "
+        f"{rep.double_symbols_object or 'none'}, linked firmware {rep.double_symbols_firmware or 'none'}"
+        f" -> **{'PASS' if rep.double_free else 'FAIL'}**.",
+        "",
+        "## Cost of one step",
+        "",
+        f"Instructions executed per call of `{STEP}` (callees included), exact, by QEMU's exec trace "
+        f"(`-singlestep -d exec,nochain`; Debian's QEMU 7.2 has no TCG plugins), on {len(ins)} states of "
+        f"the default closed loop: min {min(ins)}, mean {np.mean(ins):.0f}, max {max(ins)}.",
+        "",
+        f"QEMU has no cycle model. Cycles are estimated per executed instruction from the traced PCs with "
+        f"Cortex-M4 TRM timings at the upper end of each range, zero-wait-state flash (loads/stores 2, "
+        f"taken branch 1+{BRANCH_REFILL}, LDM/STM/PUSH/POP 1+N, VMLA 3, VDIV/VSQRT 14, other 1): "
+        f"max {max(rep.cycles):.0f} cycles per step, i.e. an assumed CPI of **{rep.cpi:.2f}**.",
+        f"Max loop rate at {rep.clock_hz / 1e6:.0f} MHz with {rep.cpu_share:.0%} CPU for the controller: "
+        f"{rep.cpu_share:.2f} x {rep.clock_hz:.3g} / {max(rep.cycles):.0f} = "
+        f"**{rep.max_rate_hz / 1e3:.1f} kHz** (at CPI 1.0: "
+        f"{rep.cpu_share * rep.clock_hz / max(ins) / 1e3:.1f} kHz).",
+        "",
+        "## Goals",
+        "",
+        *[f"- {'met' if ok else '**MISSED**'}: {goal}" for goal, ok in rep.goals.items()],
+        "",
+    ]
+    return "\n".join(lines)
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def write_report(rep: TargetReport, out_dir: Path) -> tuple[Path, Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    doc = asdict(rep)
+    doc["double_free"] = rep.double_free
+    md, js = out_dir / "target.md", out_dir / "target.json"
+    _atomic_write(js, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+    _atomic_write(md, render_markdown(rep))
+    return md, js

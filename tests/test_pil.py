@@ -1,0 +1,192 @@
+"""Processor-in-the-loop on QEMU mps2-an386 (issue 5): the generated float32
+controller and plant step, cross-compiled for a Cortex-M4F, against the model.
+
+Tolerances come from codegen.pil.f32_bound (running float32 error analysis
+over the CasADi tape the C was generated from; derivation in codegen/pil.py
+and docs/performance.md), never from a tuned constant. Without the cross
+toolchain these tests skip naming the Debian package (fail under CI=true).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import piezoctl
+from piezoctl.codegen import pil, target, target_report
+from piezoctl.config import ConfigError
+
+N_REPLAY = 1000
+
+
+@pytest.fixture(scope="module")
+def setup():
+    return pil.setup(piezoctl.load_config())
+
+
+@pytest.fixture(scope="module")
+def gen_c(tmp_path_factory):
+    target.require_toolchain()
+    return pil.render_c(piezoctl.load_config(), tmp_path_factory.mktemp("pil_gen"))
+
+
+@pytest.fixture(scope="module")
+def firmware(gen_c, tmp_path_factory):
+    return pil.build_pil_firmware(gen_c, tmp_path_factory.mktemp("pil_build"))
+
+
+# ---------------------------------------------------------------- host only
+
+
+def test_f32_bound_covers_float32_evaluation_and_catches_one_ulp_more():
+    """The bound of a small tape contains numpy's float32 result, and a
+    result one float32 ulp beyond the bound is rejected (the check can fail)."""
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("f", [x], [ca.vertcat(x[0] * x[1] + 0.1, ca.tanh(x[0]) / x[1])])
+    rng = np.random.default_rng(1)
+    X = pil.f32(rng.uniform(0.5, 2.0, (500, 2)))
+    B = pil.f32_bound(f, [X])
+    a, b = X[:, 0].astype(np.float32), X[:, 1].astype(np.float32)
+    got = np.stack([a * b + np.float32(0.1), np.tanh(a) / b], axis=1).astype(np.float64)
+    assert pil.within(got, B.values[0], B.errors[0]).all()
+    beyond = B.values[0] + B.errors[0] + np.spacing(np.abs(B.values[0] + B.errors[0]).astype(np.float32))
+    assert not pil.within(beyond, B.values[0], B.errors[0]).any()
+    assert not B.near.any()
+
+
+def test_f32_bound_flags_comparison_within_its_error():
+    x = ca.SX.sym("x")
+    f = ca.Function("f", [x], [ca.if_else(x * 3.0 >= 0.3, 1.0, 0.0)])
+    B = pil.f32_bound(f, [np.array([[0.1], [0.5], [0.0]])])
+    # 0.1*3 vs 0.3 is a rounding-level tie; 1.5 and 0 are decided exactly
+    assert B.near.tolist() == [True, False, False]
+    assert {float(a[0][0, 0]) for a, _ in B.alt} == {0.0}  # the other branch of the tie
+
+
+def test_replay_vectors_cover_every_edge(setup):
+    vec = pil.replay_vectors(setup, N_REPLAY)
+    assert len(vec.x) == N_REPLAY
+    kinds = set(vec.kind)
+    for kind in ("closed-loop trajectory", "v=+-v_s", "v'_nn reversal", "command limits", "random",
+                 "projection theta_p_hat", "projection mu_hat", "projection K_a_hat"):
+        assert kind in kinds, kind
+    th_max = pil.f32(setup.p_ctrl[setup.M.layouts["p_ctrl"].index("theta_p_max")])
+    th = vec.x[:, setup.M.layouts["x_ctrl"].index("theta_p_hat")]
+    assert np.any(th == th_max)  # exactly on an upper projection bound
+    assert np.all(vec.x == pil.f32(vec.x))  # the firmware receives exactly these
+
+
+# ---------------------------------------------------------------- cross build
+
+
+def test_m4f_build_is_warning_free_under_the_host_strict_flags(gen_c):
+    from piezoctl.codegen import host
+
+    assert set(host.STRICT) | set(host.warning_flags("float")) <= set(target.M4F_FLAGS)
+    for name in ("piezo_ctrl_f32.c", "piezo_plant_f32.c"):
+        obj = target.compile_object(gen_c / name, gen_c.parent / "strict", [gen_c])  # raises on any diagnostic
+        assert obj.exists()
+
+
+def test_symbol_check_passes_on_the_float_build(gen_c, firmware):
+    obj = target.compile_object(gen_c / "piezo_ctrl_f32.c", gen_c.parent / "sym_ok", [gen_c])
+    assert target_report.double_symbols(obj, firmware) == ([], [])
+
+
+def test_symbol_check_fails_on_a_double_promoting_build(gen_c, tmp_path):
+    """A generator regression that calls double libm (tanh, fmax) from the float
+    kernel, built with warnings muted: the check must flag object and ELF."""
+    src = (gen_c / "piezo_ctrl_f32.c").read_text()
+    assert "tanhf(" in src and "fmaxf(" in src
+    sloppy = tmp_path / "piezo_ctrl_f32.c"
+    sloppy.write_text(src.replace("tanhf(", "tanh(").replace("fmaxf(", "fmax("))
+    obj = target.compile_object(sloppy, tmp_path / "obj", [gen_c], ("-w",))
+    plant = target.compile_object(gen_c / "piezo_plant_f32.c", tmp_path / "obj", [gen_c])
+    main = target.compile_object(pil.PIL_MAIN, tmp_path / "obj", [gen_c])
+    elf = target.link_firmware([obj, plant, main], tmp_path / "fw" / "sloppy.elf", [gen_c])
+    in_obj, in_elf = target_report.double_symbols(obj, elf)
+    assert {"tanh", "fmax", "__aeabi_f2d", "__aeabi_d2f"} <= set(in_obj)
+    assert "tanh" in in_elf and any(s.startswith("__aeabi_d") for s in in_elf)
+
+
+# ---------------------------------------------------------------- on target
+
+
+@pytest.fixture(scope="module")
+def replay(setup, firmware):
+    vec = pil.replay_vectors(setup, N_REPLAY)
+    rows = pil._qemu_rows(firmware, pil.replay_input(setup, vec), len(vec.x), timeout=120)
+    return vec, rows
+
+
+def test_replay_agrees_with_model(setup, replay):
+    vec, rows = replay
+    res = pil.compare_replay(setup, vec, rows)
+    print(f"\nreplay: {res.passed}/{res.n} agree, {res.strict} strict, {res.flips} branch flips accepted, "
+          f"max strict |dev|/tol {res.max_rel_of_tol:.3f}; {res.kinds}")
+    assert res.ok, res.failures
+    assert res.strict >= 300  # the strict comparison is not vacuous
+    assert res.max_rel_of_tol <= 1.0
+
+
+def test_replay_check_detects_a_one_ulp_corruption(setup, replay):
+    """v one float32 step outside its bound in one strictly compared vector: it must fail."""
+    vec, rows = replay
+    B = pil.f32_bound(setup.ctrl, [vec.x, vec.meas, vec.ref, np.tile(setup.p_ctrl, (len(vec.x), 1))])
+    nx = setup.M.layouts["x_ctrl"].size
+    i = int(np.flatnonzero(~B.near)[0])
+    bad = rows.copy()
+    # the first float32 above the bound's upper end
+    up = np.float32(B.values[1][i, 0] + B.errors[1][i, 0])
+    while float(up) <= B.values[1][i, 0] + B.errors[1][i, 0]:
+        up = np.nextafter(up, np.float32(np.inf))
+    bad[i, 1 + nx] = float(up)
+    res = pil.compare_replay(setup, vec, bad)
+    assert res.passed == res.n - 1 and res.failures[0][0] == i
+
+
+@pytest.fixture(scope="module")
+def loop(setup, firmware):
+    return pil.run_loop(setup, firmware, pil.MIN_LOOP_SAMPLES)
+
+
+def test_closed_loop_on_target_every_step_is_the_model_map(loop):
+    print(f"\nclosed loop on target: {loop}")
+    assert loop.n >= 10_000
+    assert loop.status_ok
+    assert loop.shadow_passed == loop.n
+    assert loop.shadow_max_ratio <= 1.0
+
+
+def test_closed_loop_trajectory_within_propagated_float32_bound(loop):
+    """y and v of the target loop stay within the first-order propagated
+    float32 bound of the model's sampled loop (pil.loop_bound)."""
+    assert np.isfinite(loop.max_bound_y) and np.isfinite(loop.max_bound_v)
+    assert loop.ratio_y <= 1.0
+    assert loop.ratio_v <= 1.0
+
+
+# ---------------------------------------------------------------- commands
+
+
+def test_pil_rejects_bad_vector_count():
+    from piezoctl.codegen import target_cli
+
+    with pytest.raises(ConfigError, match="--vectors"):
+        target_cli.cmd_pil(argparse.Namespace(config=None, vectors=0))
+
+
+def test_report_writes_md_and_json(tmp_path, gen_c):
+    from piezoctl.codegen import target_cli
+
+    rc = target_cli.cmd_report(argparse.Namespace(target="cortex-m4f", out=str(tmp_path)))
+    doc = json.loads((tmp_path / "target.json").read_text())
+    md = (tmp_path / "target.md").read_text()
+    assert rc == 0 and doc["double_free"]
+    assert doc["controller_object"][".text"] > 0 and doc["stack_bytes"] > 0
+    assert "tanhf" in doc["libm"] and len(doc["instructions"]) == target_report.N_COUNT_VECTORS
+    assert "assumed CPI" in md and "kHz" in md and doc["cpi"] >= 1.0
+    assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temp file
