@@ -67,7 +67,7 @@ SCHEMA: dict[str, dict[str, object]] = {
     },
     "gains": {
         "lambda_p": F, "k_pd": F, "k_b": F, "eta": F, "gamma": F, "beta": F,
-        "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F,
+        "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F, "young_weight": F,
     },
     "bounds": {
         "a_min": F, "a_max": F, "theta_p_min": F3, "theta_p_max": F3,
@@ -246,7 +246,7 @@ RULES: dict[str, dict[str, list]] = {
     "gains": {
         "lambda_p": [_gt(0)], "k_pd": [_gt(0)], "k_b": [_gt(0)], "eta": [_gt(0)],
         "gamma": [_gt(0)], "beta": [_gt(0)], "K_pr": [_gt(0)], "L1": [_gt(0)],
-        "L2": [_ge(0)], "Gamma": [_gt(0)], "k_p1": [_ge(0)],
+        "L2": [_ge(0)], "Gamma": [_gt(0)], "k_p1": [_ge(0)], "young_weight": [_gt(0)],
     },
     "bounds": {
         "a_min": [_gt(0), _lt_key("bounds.a_max")],

@@ -22,7 +22,8 @@ controller_step (the firmware)
     sample (primed = 0) Delta tau_pd = 0: tau_pd of the "previous sample"
     equals tau_pd(0), the consistent initial state.
     Observer and adaptive states: explicit Euler over Ts, with the projection
-    step (Euler then clip). Amplifier limits: v[k+1] is clipped to
+    step (Euler then clip), with compensated accumulation for float32 (hi + res,
+    projection.accumulate). Amplifier limits: v[k+1] is clipped to
     [v_min, v_max] and to |v[k+1] - v[k]| <= dv_max*Ts. Anti-windup: when the
     command saturates, the compensator adaptation (W_1_hat, mu_hat, K_a_hat)
     is frozen for that sample, and the observer is driven by the applied
@@ -37,7 +38,7 @@ import casadi as ca
 
 from . import adaptive_laws as laws
 from . import compensator, controller, hysteresis, network, observer, plant, tracking
-from .projection import clip, proj_step
+from .projection import accumulate, clip, proj_step_split
 
 
 def _hyst_args(P):
@@ -116,41 +117,85 @@ def baseline_rhs(C, P, XB, ref):
     return dXB, dict(e_p=e_p, r_p=r_p, v=v, v_dot=v_dot, tau_pd=v)
 
 
+#: controller states integrated with compensated accumulation (field f has f_res)
+SPLIT = ("y_hat", "tau_hat", "theta_p_hat", "W_hat", "mu_hat", "K_a_hat")
+
+
+def effective(X, name):
+    """The value of a split state: hi + res (exact arithmetic: the Euler state)."""
+    return X[name] + X[name + "_res"]
+
+
+def tau_pd_increment(C, X, meas, ref, theta_now):
+    """tau_pd[k] - tau_pd[k-1] of (44), formed from differences of the inputs.
+
+    By linearity of (19)-(20), (22) and (44) in the signals:
+    Delta tau_pd = k_pd*Delta r_p + Delta Y^T theta_hat[k] + Y[k-1]^T Delta theta_hat,
+    with Delta r_p, Delta Y the same blocks evaluated on the input differences.
+    Differencing two rounded tau_pd ~ 100 would leave ulp(tau_pd)/Ts of noise in
+    tau_pd' (about 8 at Ts = 1 us in float32); the input differences are exact.
+    """
+    lam = C["lambda_p"]
+    d = [meas[0] - X["y_prev"], meas[1] - X["y_dot_prev"]] + [ref[i] - X["ref_prev"][i] for i in range(3)]
+    de, de_dot, dr = tracking.tracking_errors(d[0], d[1], d[2], d[3], lam)
+    dY = tracking.regressor(d[0], d[3], d[4], de, de_dot, lam)
+    e0, e0_dot, _ = tracking.tracking_errors(X["y_prev"], X["y_dot_prev"], X["ref_prev"][0], X["ref_prev"][1], lam)
+    Y0 = tracking.regressor(X["y_prev"], X["ref_prev"][1], X["ref_prev"][2], e0, e0_dot, lam)
+    return controller.tau_pd(dr, dY, theta_now, C["k_pd"]) + ca.dot(Y0, X["theta_p_hat_inc"])
+
+
+def _command(C, X, dv_cmd):
+    """Amplifier limits on the integrated command; returns (v_acc, v_res, v, saturated).
+
+    v is the command sent (the accumulator rounded to the working precision); the
+    plant ramps from the previous v to this one, so (v - v_prev)/Ts is the applied
+    rate (exact in float32: both are representable and close).
+    """
+    Ts, v_prev = C["Ts"], X["v"]
+    upper = ca.fmin(C["v_max"], v_prev + C["dv_max"] * Ts)
+    lower = ca.fmax(C["v_min"], v_prev - C["dv_max"] * Ts)
+    v_free = X["v_acc"] + X["v_res"] + dv_cmd
+    saturated = ca.logic_or(v_free > upper, v_free < lower)
+    acc, res = accumulate(X["v_acc"], X["v_res"], dv_cmd)
+    acc = ca.if_else(saturated, clip(v_free, lower, upper), acc)
+    res = ca.if_else(saturated, 0, res)
+    return acc, res, acc + res, saturated
+
+
 def controller_step(C, X, meas, ref, V_2, n_jump):
     """One firmware sample: returns (X_next dict, signals dict incl. v command)."""
     Ts = C["Ts"]
     y, y_dot = meas[0], meas[1]
-    s = _controller_core(C, X, y, y_dot, ref[0], ref[1], ref[2])
-    d_tau_pd = ca.if_else(X["primed"] > 0.5, s["tau_pd"] - X["tau_pd_prev"], 0)
+    E = {k: effective(X, k) for k in SPLIT}
+    E.update(v=X["v"], primed=X["primed"])
+    s = _controller_core(C, E, y, y_dot, ref[0], ref[1], ref[2])
+    d_tau_pd = ca.if_else(X["primed"] > 0.5, tau_pd_increment(C, X, meas, ref, E["theta_p_hat"]), 0)
     t_pd_dot = d_tau_pd / Ts
-    v_dot_nn = compensator.v_dot_before_network(X["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, s["r_p"])
-    Theta, F2 = _network(C, X, V_2, n_jump, s["tau_pd"], v_dot_nn)
+    v_dot_nn = compensator.v_dot_before_network(E["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, s["r_p"])
+    Theta, F2 = _network(C, E, V_2, n_jump, s["tau_pd"], v_dot_nn)
     # (39) integrated over the sample with the tau_pd' term as an exact increment.
-    dv_cmd = X["mu_hat"] * (Ts * (C["k_b"] * s["tau_pe"] + F2 + s["r_p"]) + d_tau_pd)
-    v_free = X["v"] + dv_cmd
-    upper = ca.fmin(C["v_max"], X["v"] + C["dv_max"] * Ts)
-    lower = ca.fmax(C["v_min"], X["v"] - C["dv_max"] * Ts)
-    v_next = clip(v_free, lower, upper)
-    saturated = ca.logic_or(v_free > upper, v_free < lower)
+    dv_cmd = E["mu_hat"] * (Ts * (C["k_b"] * s["tau_pe"] + F2 + s["r_p"]) + d_tau_pd)
+    v_acc, v_res, v_next, saturated = _command(C, X, dv_cmd)
     adapt = ca.if_else(saturated, 0, 1)
     v_dot_applied = (v_next - X["v"]) / Ts
-    y_hat_dot, tau_hat_dot = observer.observer_rates(y, y_dot, X["y_hat"], X["tau_hat"], v_dot_applied,
-                                                     X["K_a_hat"], F2, C["L1"], C["L2"], C["K_pr"])
+    y_hat_dot, tau_hat_dot = observer.observer_rates(y, y_dot, E["y_hat"], E["tau_hat"], v_dot_applied,
+                                                     E["K_a_hat"], F2, C["L1"], C["L2"], C["K_pr"])
     S = laws.S_signal(t_pd_dot, F2, s["r_p"])
-    Xn = dict(
-        y_hat=X["y_hat"] + Ts * y_hat_dot,
-        tau_hat=X["tau_hat"] + Ts * tau_hat_dot,
-        theta_p_hat=proj_step(X["theta_p_hat"], laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]),
-                              Ts, C["theta_p_min"], C["theta_p_max"]),
-        W_hat=X["W_hat"] + adapt * Ts * laws.W_hat_rate(Theta, X["W_hat"], s["tau_pe"], C["Gamma"], C["k_p1"]),
-        mu_hat=proj_step(X["mu_hat"], adapt * laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]),
-                         Ts, C["mu_min"], C["mu_max"]),
-        K_a_hat=proj_step(X["K_a_hat"], adapt * laws.K_a_hat_raw_rate(s["tau_pe"], S, X["mu_hat"], C["gamma"]),
-                          Ts, C["K_a_hat_min"], C["K_a_hat_max"]),
-        v=v_next,
-        tau_pd_prev=s["tau_pd"],
-        primed=ca.SX(1),
-    )
+    Xn = {}
+    for name, inc in (("y_hat", Ts * y_hat_dot), ("tau_hat", Ts * tau_hat_dot),
+                      ("W_hat", adapt * Ts * laws.W_hat_rate(Theta, E["W_hat"], s["tau_pe"], C["Gamma"], C["k_p1"]))):
+        Xn[name], Xn[name + "_res"] = accumulate(X[name], X[name + "_res"], inc)
+    projected = (
+        ("theta_p_hat", laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]), "theta_p_min", "theta_p_max"),
+        ("mu_hat", adapt * laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]), "mu_min", "mu_max"),
+        ("K_a_hat", adapt * laws.K_a_hat_raw_rate(s["tau_pe"], S, E["mu_hat"], C["gamma"]),
+         "K_a_hat_min", "K_a_hat_max"))
+    for name, rho, lo, hi in projected:
+        Xn[name], Xn[name + "_res"], inc = proj_step_split(X[name], X[name + "_res"], rho, Ts, C[lo], C[hi])
+        if name == "theta_p_hat":
+            Xn["theta_p_hat_inc"] = inc
+    Xn.update(v=v_next, v_acc=v_acc, v_res=v_res, y_prev=y, y_dot_prev=y_dot, ref_prev=ref,
+              primed=ca.SX(1))
     sig = dict(s, v=v_next, v_dot=v_dot_applied, F2_hat=F2, saturated=saturated, Theta=Theta)
     return Xn, sig
 

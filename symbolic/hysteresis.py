@@ -66,7 +66,10 @@ def relax_segment(tau0, v0, v1, s, alpha, p, q, g0):
     """Exact tau at v1 after a monotone move v0 -> v1 inside one region."""
     def tau_lin(v):
         return p * v + q + s * (g0 - p) / alpha
-    return tau_lin(v1) + (tau0 - tau_lin(v0)) * ca.exp(-alpha * ca.fabs(v1 - v0))
+    # = tau_lin(v1) + (tau0 - tau_lin(v0))*E, E = exp(-alpha|v1 - v0|), rearranged so
+    # that v1 = v0 returns tau0 exactly and small per-sample moves lose no digits.
+    dv = v1 - v0
+    return tau0 * ca.exp(-alpha * ca.fabs(dv)) + p * dv - ca.expm1(-alpha * ca.fabs(dv)) * tau_lin(v0)
 
 
 def _clip_to_region(v, region, v_s):

@@ -35,12 +35,30 @@ def plant_param_layout():
     return L
 
 
-def controller_state_layout(n_theta, discrete):
-    L = Layout("x_ctrl" if discrete else "x_ctrl_ct")
-    L.add("y_hat").add("tau_hat").add("theta_p_hat", 3).add("W_hat", n_theta)
-    L.add("mu_hat").add("K_a_hat").add("v")
+def _split_sizes(n_theta):
+    return dict(y_hat=1, tau_hat=1, theta_p_hat=3, W_hat=n_theta, mu_hat=1, K_a_hat=1)
+
+
+def _memory_fields():
+    """Discrete memory: last inputs (for Delta tau_pd), last theta_hat increment, primed."""
+    return [("y_prev", 1), ("y_dot_prev", 1), ("ref_prev", 3), ("theta_p_hat_inc", 3), ("primed", 1)]
+
+
+def controller_state_layout(n_theta, discrete, effective=False):
+    """x_ctrl (firmware: split accumulators + memory), x_ctrl_eff (same without the
+    accumulator residuals: what the state means in exact arithmetic), x_ctrl_ct."""
+    name = "x_ctrl_ct" if not discrete else ("x_ctrl_eff" if effective else "x_ctrl")
+    L = Layout(name)
+    for f, n in _split_sizes(n_theta).items():
+        L.add(f, n)
+    L.add("v")
+    if discrete and not effective:
+        for f, n in _split_sizes(n_theta).items():
+            L.add(f + "_res", n)
+        L.add("v_acc").add("v_res")
     if discrete:
-        L.add("tau_pd_prev").add("primed")
+        for f, n in _memory_fields():
+            L.add(f, n)
     return L
 
 
@@ -67,8 +85,10 @@ class Model:
         ini, L = self.cfg["initial"], self.layouts[name]
         vals = dict(y_hat=ini["y_hat"], tau_hat=ini["tau_hat"], theta_p_hat=ini["theta_p_hat"],
                     W_hat=np.full(self.n_theta, ini["W_hat"]), mu_hat=ini["mu_hat"],
-                    K_a_hat=ini["K_a_hat"], v=ini["v"], tau_pd_prev=0.0, primed=0.0,
+                    K_a_hat=ini["K_a_hat"], v=ini["v"], v_acc=ini["v"], v_res=0.0, primed=0.0,
+                    y_prev=0.0, y_dot_prev=0.0, ref_prev=np.zeros(3), theta_p_hat_inc=np.zeros(3),
                     y=ini["y"], y_dot=ini["y_dot"], tau_pr=ini["tau_pr"])
+        vals.update({f + "_res": np.zeros(n) for f, n in _split_sizes(self.n_theta).items()})
         return L.pack({k: vals[k] for k, _ in L.fields})
 
 
@@ -162,6 +182,25 @@ def _block_functions(n_sigmoid, n_jump, n_theta):
     return F
 
 
+def _effective_step(step, LXd, LXe, n_theta):
+    """controller_step on x_ctrl_eff: residuals enter as 0 and leave summed into hi.
+
+    In exact arithmetic this is the same map as controller_step (hi + res is the
+    Euler state); its Jacobian has no neutral modes from the residuals, so the
+    sampled-data analysis uses it.
+    """
+    xe, XE = LXe.sym()
+    full = dict(XE)
+    full.update({f + "_res": ca.SX.zeros(n) for f, n in _split_sizes(n_theta).items()})
+    full.update(v_acc=XE["v"], v_res=ca.SX(0))
+    meas, ref, pc = ca.SX.sym("meas", 2), ca.SX.sym("ref", 3), ca.SX.sym("p_ctrl", step.size1_in(3))
+    xn, v, tau_pd, sat = step(_dict_vec(LXd, full), meas, ref, pc)
+    N = LXd.split(xn)
+    eff = {k: (N[k] + N[k + "_res"]) if k + "_res" in N else N[k] for k, _ in LXe.fields}
+    return ca.Function("controller_step_eff", [xe, meas, ref, pc], [_dict_vec(LXe, eff), v, tau_pd, sat],
+                       ["x", "meas", "ref", "p_ctrl"], ["x_next", "v", "tau_pd", "saturated"])
+
+
 def build_model(cfg):
     """All blocks and loops for a validated config (see piezoctl.config)."""
     net, sim = cfg["network"], cfg["simulation"]
@@ -171,8 +210,10 @@ def build_model(cfg):
 
     LC, LP = controller_param_layout(n_sig), plant_param_layout()
     LXd, LXc = controller_state_layout(n_theta, True), controller_state_layout(n_theta, False)
+    LXe = controller_state_layout(n_theta, True, effective=True)
     LXP, LXB = plant_state_layout(), baseline_state_layout()
-    layouts = dict(p_ctrl=LC, p_plant=LP, x_ctrl=LXd, x_ctrl_ct=LXc, x_plant=LXP, x_base=LXB)
+    layouts = dict(p_ctrl=LC, p_plant=LP, x_ctrl=LXd, x_ctrl_eff=LXe, x_ctrl_ct=LXc, x_plant=LXP,
+                   x_base=LXB)
 
     F = _block_functions(n_sig, n_jump, n_theta)
     pc, C = LC.sym()
@@ -209,6 +250,7 @@ def build_model(cfg):
         "piezo_ctrl_step", [xd, meas, ref3, pc],
         [_dict_vec(LXd, XDn), dsig["v"], dsig["tau_pd"], dsig["saturated"]],
         ["x", "meas", "ref", "p_ctrl"], ["x_next", "v", "tau_pd", "saturated"])
+    F["controller_step_eff"] = _effective_step(F["controller_step"], LXd, LXe, n_theta)
     xp2, XP2 = LXP.sym()
     v0, v1 = ca.SX.sym("v0"), ca.SX.sym("v1")
     Ts = ca.SX.sym("Ts")

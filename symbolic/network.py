@@ -41,17 +41,18 @@ def sigmoid(x):
 
 def jump_unit(x, k, shape):
     """phi_k(x): right-continuous step (k = 0) or tanh(shape*x/2)^k (k >= 1), 0 for x < 0."""
-    if k == 0:
-        return ca.if_else(x >= 0, 1, 0)
-    t = ca.tanh(shape * ca.fmax(x, 0) / 2)
-    out = t
-    for _ in range(k - 1):
-        out = out * t
-    return out
+    return jump_block(x, k + 1, shape)[k]
 
 
 def jump_block(x, n_jump, shape):
-    return [jump_unit(x, k, shape) for k in range(n_jump)]
+    """[phi_0(x), ..., phi_{n_jump-1}(x)]: one tanh, then successive products."""
+    units = [ca.if_else(x >= 0, 1, 0)]
+    t = ca.tanh(shape * ca.fmax(x, 0) / 2)
+    power = t
+    for _ in range(1, n_jump):
+        units.append(power)
+        power = power * t
+    return units
 
 
 def basis(h, v_s, V_2, n_jump, shape):

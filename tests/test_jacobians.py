@@ -91,9 +91,13 @@ def x_ctrl(layout="x_ctrl", **kw):
     L = M.layouts[layout]
     vals = L.unpack(M.x0(layout))
     vals.update(y_hat=0.6, tau_hat=1.0, W_hat=VEC["W_hat"], v=1.7)
-    if layout == "x_ctrl":
-        vals.update(tau_pd_prev=4.0, primed=1.0)
+    if layout in ("x_ctrl", "x_ctrl_eff"):
+        # previous sample's inputs slightly behind the nominal ones; primed
+        r = ref_at(0.3, 3)
+        vals.update(y_prev=SIG["y"] - 1e-4, y_dot_prev=SIG["y_dot"] - 1e-3, ref_prev=r - 1e-4, primed=1.0)
     vals.update(kw)
+    if layout == "x_ctrl" and "v_acc" not in kw:
+        vals["v_acc"] = vals["v"]  # the accumulator holds the command (residual 0)
     return L.pack(vals)
 
 
@@ -123,6 +127,8 @@ def nominal(name):
         out.update(x=x_base(), ref=ref_at(0.3, 4))
     elif name == "controller_step":
         out.update(x=x_ctrl(), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
+    elif name == "controller_step_eff":
+        out.update(x=x_ctrl("x_ctrl_eff"), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
     elif name == "plant_step":
         out.update(x=x_plant(), Ts=PC["Ts"])
     names = [f.name_in(i) for i in range(f.n_in())]
@@ -156,7 +162,10 @@ RANGE = dict(y=(-10, 10), y_dot=(-1e3, 1e3), tau_pr=(-40, 40), tau0=(-40, 40), v
              frequency_hz=(0.01, 100), h=(-200, 200), Y=(-100, 100), W_hat=(-5, 5), Theta=(0, 1),
              V_2=(-1, 1), Ts=(1e-8, 1e-2), ref=(-10, 10), meas=(-10, 10))
 X_CTRL_RANGE = dict(y_hat=(-10, 10), tau_hat=(-40, 40), W_hat=(-5, 5), mu_hat=RANGE["mu_hat"],
-                    K_a_hat=RANGE["K_a_hat"], v=RANGE["v"], tau_pd_prev=(-200, 200), primed=(0, 1))
+                    K_a_hat=RANGE["K_a_hat"], v=RANGE["v"], primed=(0, 1), v_acc=RANGE["v"],
+                    y_prev=RANGE["y"], y_dot_prev=(-100, 100), ref_prev=RANGE["ref"],
+                    theta_p_hat_inc=(-1e-6, 1e-6), **{f + "_res": (-1e-3, 1e-3) for f in (
+                        "y_hat", "tau_hat", "theta_p_hat", "W_hat", "mu_hat", "K_a_hat", "v")})
 X_PLANT_RANGE = dict(y=RANGE["y"], y_dot=(-100, 100), tau_pr=RANGE["tau_pr"])
 
 
@@ -194,6 +203,8 @@ def random_point(name, data):
                 point[key] = _state(data, "x_base", X_PLANT_RANGE)
             elif name == "controller_step":
                 point[key] = _state(data, "x_ctrl", X_CTRL_RANGE)
+            elif name == "controller_step_eff":
+                point[key] = _state(data, "x_ctrl_eff", X_CTRL_RANGE)
             else:
                 point[key] = _state(data, "x_plant", X_PLANT_RANGE)
         elif key == "theta_p_hat":  # inside its projection box
@@ -328,10 +339,13 @@ def _controller_step_points():
         pts.append((f"primed={primed}", name, _set(base, x=x_ctrl(primed=primed))))
         for v in (V_S, -V_S):
             pts.append((f"primed={primed},v={v}", name, _set(base, x=x_ctrl(primed=primed, v=v))))
-    # tau_pd' increment 0 (tau_pd_prev = tau_pd) and mu_hat = 0: v'_nn = 0 exactly.
+    # tau_pd' increment 0 (previous inputs = current, theta_p_hat_inc = 0) and
+    # mu_hat = 0: v'_nn = 0 exactly.
     tau_pd = _step_out(base)[2]
+    same = dict(y_prev=base["meas"][0], y_dot_prev=base["meas"][1], ref_prev=np.asarray(base["ref"]),
+                theta_p_hat_inc=np.zeros(3))
     for v in (1.7, V_S, -V_S):
-        pts.append((f"v'_nn=0,v={v}", name, _set(base, x=x_ctrl(tau_pd_prev=tau_pd, mu_hat=0.0, v=v))))
+        pts.append((f"v'_nn=0,v={v}", name, _set(base, x=x_ctrl(mu_hat=0.0, v=v, v_acc=v, **same))))
     pts.append(("tau_pe=0", name, _set(base, x=x_ctrl(tau_hat=tau_pd))))
     for field, (lo, hi) in dict(theta_p_hat=(PC["theta_p_min"], PC["theta_p_max"]),
                                 mu_hat=(PC["mu_min"], PC["mu_max"]),
@@ -339,6 +353,21 @@ def _controller_step_points():
         for b in (lo, hi):
             pts.append((f"{field} on bound", name, _set(base, x=x_ctrl(**{field: b}))))
     pts += _saturation_points(base)
+    pts += _effective_step_points()
+    return pts
+
+
+def _effective_step_points():
+    """controller_step_eff (the analysis map): primed 0/1, v = +-v_s, estimates on bounds."""
+    name = "controller_step_eff"
+    base = nominal(name)
+    base["p_ctrl"] = _p_ctrl_with(Ts=TS_DYADIC)
+    pts = [(f"primed={p},v={v}", name, _set(base, x=x_ctrl("x_ctrl_eff", primed=p, v=v)))
+           for p in (0.0, 1.0) for v in (1.7, V_S, -V_S)]
+    for field, (lo, hi) in dict(theta_p_hat=(PC["theta_p_min"], PC["theta_p_max"]),
+                                mu_hat=(PC["mu_min"], PC["mu_max"]),
+                                K_a_hat=(PC["K_a_hat_min"], PC["K_a_hat_max"])).items():
+        pts += [(f"{field} on bound", name, _set(base, x=x_ctrl("x_ctrl_eff", **{field: b}))) for b in (lo, hi)]
     return pts
 
 

@@ -70,3 +70,26 @@ def test_interior_step_is_plain_euler(box, rho, dt):
     free = theta + dt * rho
     assume(lo < theta < hi and lo <= free <= hi)
     assert proj(theta, rho, lo, hi, dt)[1] == free
+
+
+# --- compensated accumulation (float32 firmware) ----------------------------------
+def _split_fn():
+    import casadi as ca
+    from piezoctl.symbolic import projection
+    hi, res, rho, dt, lo, up = (ca.SX.sym(n) for n in ("hi", "res", "rho", "dt", "lo", "up"))
+    h, r, inc = projection.proj_step_split(hi, res, rho, dt, lo, up)
+    return ca.Function("split", [hi, res, rho, dt, lo, up], [h, r, inc])
+
+
+SPLIT = _split_fn()
+
+
+@settings(deadline=None)
+@given(lo=st.floats(-10, 0), width=st.floats(1e-6, 10), u=st.floats(0, 1),
+       rho=st.floats(-1e6, 1e6), dt=st.floats(1e-9, 1e2))
+def test_split_step_never_leaves_bounds(lo, width, u, rho, dt):
+    """hi and hi + res both stay in the box, whatever the rate and step."""
+    up = lo + width
+    hi = lo + u * width
+    h, r, _ = (float(z) for z in SPLIT(hi, 0.0, rho, dt, lo, up))
+    assert lo <= h <= up and lo <= h + r <= up

@@ -173,6 +173,22 @@ def _draw_state(data, model):
     return x, xs
 
 
+def _draw_memory(data, x, xs, meas, ref):
+    """Accumulator residuals (|res| <= 2^-12 |hi|, the transfer threshold), v_acc near v,
+    and the previous sample's inputs near the current ones (small steps, sometimes a big one)."""
+    frac = st.floats(-2.0 ** -12, 2.0 ** -12)
+    for name in ("y_hat", "tau_hat", "theta_p_hat", "W_hat", "mu_hat", "K_a_hat"):
+        for j in range(xs[name].start, xs[name].stop):
+            x[j - xs[name].start + xs[name + "_res"].start] = x[j] * data.draw(frac)
+    x[xs["v_acc"]] = x[xs["v"]]
+    x[xs["v_res"]] = x[xs["v"]] * data.draw(frac)
+    step = st.one_of(st.floats(-1e-3, 1e-3), st.floats(-0.5, 0.5))
+    x[xs["y_prev"]] = meas[0] - data.draw(step)
+    x[xs["y_dot_prev"]] = meas[1] - data.draw(step)
+    x[xs["ref_prev"]] = [r - data.draw(step) for r in ref]
+    x[xs["theta_p_hat_inc"]] = [data.draw(st.floats(-1e-9, 1e-9)) for _ in range(3)]
+
+
 def _draw_inputs(data):
     yd = [data.draw(st.floats(-3, 3)), data.draw(st.floats(-2, 2)), data.draw(st.floats(-1.3, 1.3))]
     meas = [yd[0] + data.draw(st.floats(-0.5, 0.5)), data.draw(st.floats(-5, 5))]
@@ -262,14 +278,12 @@ def test_kernel_matches_model(prec, data, errmodel, libs, model):
     x, xs = _draw_state(data, model)
     meas, ref = _draw_inputs(data)
     lib = libs[prec][0]
-    # tau_pd_prev around the model's tau_pd of this draw (small increment, sometimes a big one)
-    tpd = float(model.functions["controller_step"](x, meas, ref, model.p_ctrl)[2])
-    x[xs["tau_pd_prev"]] = tpd - data.draw(st.one_of(st.floats(-1e-3, 1e-3), st.floats(-10, 10)))
+    _draw_memory(data, x, xs, meas, ref)
     if data.draw(st.booleans()):  # put one input exactly onto a switching surface of the tape
         j = data.draw(st.integers(0, errmodel.n_switch - 1))
         which, coord, lo, hi = data.draw(st.sampled_from([
             (0, xs["tau_hat"].start, -40.0, 40.0), (0, xs["v"].start, -100.0, 100.0),
-            (0, xs["tau_pd_prev"].start, tpd - 20, tpd + 20), (1, 1, -5.0, 5.0)]))
+            (0, xs["y_dot_prev"].start, meas[1] - 5, meas[1] + 5), (1, 1, -5.0, 5.0)]))
         args = [x, meas, ref, model.p_ctrl]
         c = _seek_switch(errmodel, args, j, which, coord, lo, hi, prec)
         if c is not None:

@@ -3,13 +3,20 @@
 The conditions are the re-derived readings of docs/equations.md and
 paper-notes.md point 12, each written ``lhs > rhs``:
 
-    C1  b/(kc) + k_pd > 1/2                  r_p coefficient of (47)
-    C2  K_pr > 2                              e_2 coefficient of (47)
+    C1  b/(kc) + k_pd > eps/2                r_p coefficient of (47)
+    C2  K_pr > 3/2 + 1/(2 eps)                e_2 coefficient of (47)
     C3  k_b*mu_min*K_a_hat_min > K_pr^2/2 + 1 tau_pe coefficient (printed with a_max:
                                               V_2' holds k_b*mu_hat*K_a_hat, whose
                                               worst case over the projection sets
                                               is mu_min*K_a_hat_min)
     C4  L1 > (3/2) L2^2                       e_1 coefficient of (47)
+
+eps = gains.young_weight is the weight of Young's inequality on the cross term
+-e_2*r_p of (46): -e_2 r_p <= (eps/2) r_p^2 + e_2^2/(2 eps). The paper uses eps = 1,
+which gives its printed C1 (b/(kc) + k_pd - 1/2 > 0) and C2 (K_pr - 2 > 0); the
+other three e_2^2/2 terms of (46) are unchanged, hence 3/2 + 1/(2 eps). A smaller
+eps trades a smaller k_pd (a slower r_p loop, hence a slower admissible sample
+rate) for a larger K_pr; the proof is otherwise identical (docs/verification.md).
 
 The uncertainty box. The config schema has no interval keys, so the box is read
 from the existing bounds: the projection of (45) only makes sense if the true
@@ -72,10 +79,11 @@ def lyapunov_conditions(cfg):
     """C1-C4 at the worst corner of the box (see module docstring)."""
     g, box = cfg["gains"], uncertainty_box(cfg)
     bkc_min, mu_min, Ka_min = box["b_over_kc"][0], box["mu_hat"][0], box["K_a_hat"][0]
+    eps = g["young_weight"]
     return [
-        _condition("C1", "b/(kc) + k_pd - 1/2 > 0  [b/(kc) = bounds.theta_p_min[1]]",
-                   bkc_min + g["k_pd"], 0.5),
-        _condition("C2", "K_pr - 2 > 0", g["K_pr"], 2.0),
+        _condition("C1", "b/(kc) + k_pd - eps/2 > 0  [b/(kc) = bounds.theta_p_min[1], eps = gains.young_weight]",
+                   bkc_min + g["k_pd"], eps / 2),
+        _condition("C2", "K_pr - 3/2 - 1/(2 eps) > 0", g["K_pr"], 1.5 + 1 / (2 * eps)),
         _condition("C3", "k_b*mu_min*K_a_hat_min - K_pr^2/2 - 1 > 0  [mu_min = a_min/a_max]",
                    g["k_b"] * mu_min * Ka_min, g["K_pr"] ** 2 / 2 + 1),
         _condition("C4", "L1 - (3/2)*L2^2 > 0", g["L1"], 1.5 * g["L2"] ** 2),
@@ -141,8 +149,8 @@ def check_gains(cfg, model=None):
 
 
 def k_pd_min(cfg):
-    """Smallest k_pd satisfying C1 over the box (the fast-r_p-mode conflict of docs)."""
-    return 0.5 - uncertainty_box(cfg)["b_over_kc"][0]
+    """Smallest k_pd satisfying C1 over the box at the configured eps."""
+    return cfg["gains"]["young_weight"] / 2 - uncertainty_box(cfg)["b_over_kc"][0]
 
 
 def box_vertices(cfg):

@@ -16,7 +16,7 @@ give eigenvalues at or next to 1 whatever Ts is, and at a projection bound the
 clip makes their rows exactly the identity or zero. They are frozen (held as
 parameters at the vertices of their boxes and at the nominal values) and the
 loop modes are the eigenvalues of the Jacobian restricted to the loop states
-(y, y', tau_pr, y_hat, tau_hat, v, tau_pd_prev); "primed" is the constant 1
+(y, y', tau_pr, y_hat, tau_hat, v and the input memory); "primed" is the constant 1
 after the first sample (eigenvalue 0) and is dropped. The full-state spectral
 radius is reported for information only, as a rate (rho_full - 1)/Ts.
 
@@ -47,14 +47,16 @@ from . import linear
 TS_LO, TS_HI = 1e-8, 1e-2
 SCAN_PER_DECADE = 4
 BISECT_RTOL = 1e-3
-LOOP_D = ("y_hat", "tau_hat", "v", "tau_pd_prev")
+LOOP_D = ("y_hat", "tau_hat", "v", "y_prev", "y_dot_prev", "ref_prev")
 
 
 class SampledLoop:
     def __init__(self, M):
         self.M = M
         F = M.functions
-        LP, LX, LC = M.layouts["x_plant"], M.layouts["x_ctrl"], M.layouts["p_ctrl"]
+        # the effective-state step: the firmware map in exact arithmetic, without the
+        # neutral modes of its float32 accumulator residuals (symbolic.model)
+        LP, LX, LC = M.layouts["x_plant"], M.layouts["x_ctrl_eff"], M.layouts["p_ctrl"]
         self.np_, self.nc = LP.size, LX.size
         self.iTs = LC.index("Ts").start
         self.iv = LX.index("v").start
@@ -63,7 +65,7 @@ class SampledLoop:
         pc = ca.SX.sym("pc", LC.size)
         pp = ca.SX.sym("pp", M.p_plant.size)
         xp, xc = z[:self.np_], z[self.np_:]
-        xc_n, v, tau_pd, _ = F["controller_step"](xc, xp[0:2], ref, pc)
+        xc_n, v, tau_pd, _ = F["controller_step_eff"](xc, xp[0:2], ref, pc)
         xp_n = F["plant_step"](xp, xc[self.iv], v, pc[self.iTs], pp)
         zn = ca.vertcat(xp_n, xc_n)
         self.step = ca.Function("sampled_step", [z, ref, pc, pp], [zn, tau_pd])
@@ -96,22 +98,20 @@ class SampledLoop:
     def state(self, t, frozen, Ts, label=None):
         """Operating point (linear.CTLinearization.state) + consistent discrete memory.
 
-        tau_pd_prev = tau_pd of the ideal state one sample earlier, primed = 1.
+        The memory holds the inputs of one sample earlier (the ideal plant state and
+        the reference at t - Ts), theta_p_hat_inc = 0 (adaptation frozen), primed = 1.
         """
         M = self.M
         ref, xct = self._ct_state(t, label, frozen) if label else (None, None)
         if ref is None:
             ref = linear.reference_at(M, t)
             xct = self.ct.state(ref, frozen)
-        LX, LCt = M.layouts["x_ctrl"], M.layouts["x_ctrl_ct"]
+        LX, LCt = M.layouts["x_ctrl_eff"], M.layouts["x_ctrl_ct"]
         c = LCt.unpack(xct[self.np_:])
-        c.update(tau_pd_prev=0.0, primed=1.0)
-        z = np.concatenate([xct[:self.np_], LX.pack(c)])
         refp = linear.reference_at(M, t - Ts)
-        zp = z.copy()
-        zp[:self.np_] = linear.ideal_plant_state(M, refp)
-        tau_prev = np.array(self.step(zp, refp[:3], self.p_ctrl(Ts), M.p_plant)[1]).item()
-        z[self.np_ + LX.index("tau_pd_prev").start] = tau_prev
+        xpp = linear.ideal_plant_state(M, refp)
+        c.update(y_prev=xpp[0], y_dot_prev=xpp[1], ref_prev=refp[:3], theta_p_hat_inc=np.zeros(3), primed=1.0)
+        z = np.concatenate([xct[:self.np_], LX.pack(c)])
         return z, ref[:3]
 
     def points(self, cfg, Ts, n_points):

@@ -12,6 +12,8 @@ constraints are named and the exit code is 1.
 """
 from __future__ import annotations
 
+import math
+
 import casadi as ca
 import numpy as np
 
@@ -57,19 +59,104 @@ def solve_gains(cfg, fast=False, margin=MARGIN):
     return {n: float(v) for n, v in zip(NAMES, vals)}, bool(ok)
 
 
-def tune(cfg, sample_rate=None, margin=MARGIN):
-    """Return (new cfg, report dict). report["ok"] is False with report["conflict"] when no gains work."""
+def _up(x, digits=6):
+    """x rounded up to *digits* significant digits (tidy config values that keep the margin)."""
+    e = 10.0 ** (math.floor(math.log10(abs(x))) - digits + 1)
+    return float(f"{math.ceil(x / e) * e:.{digits}g}")
+
+
+def _down(x, digits=6):
+    e = 10.0 ** (math.floor(math.log10(abs(x))) - digits + 1)
+    return float(f"{math.floor(x / e) * e:.{digits}g}")
+
+
+def gains_for_k_pd(cfg, k_pd, margin=MARGIN):
+    """The smallest gains, at or above the configured ones, meeting C1-C4 with *margin*
+    at a given k_pd: eps (young_weight) from C1, then K_pr from C2, k_b from C3,
+    L1 from C4; lambda_p is raised so that k_pd*lambda_p keeps the stiffness
+    correction of a wrong theta_3 estimate (up to theta_p_max[2] - theta_p_min[2],
+    the y-term of Y) dominated (factor 2)."""
+    g, box, s = dict(cfg["gains"]), gains.uncertainty_box(cfg), 1.0 - margin
+    b = cfg["bounds"]
+    g["k_pd"] = k_pd = _down(k_pd)
+    g["lambda_p"] = _up(max(g["lambda_p"], 2.0 * (b["theta_p_max"][2] - b["theta_p_min"][2]) / k_pd))
+    g["young_weight"] = eps = _down(2.0 * (box["b_over_kc"][0] + k_pd) * s)
+    g["K_pr"] = _up(max(g["K_pr"], (1.5 + 1.0 / (2.0 * eps)) / s))
+    g["k_b"] = _up(max(g["k_b"], (g["K_pr"] ** 2 / 2 + 1) / (s * box["mu_hat"][0] * box["K_a_hat"][0])))
+    g["L1"] = _up(max(g["L1"], 1.5 * g["L2"] ** 2 / s))
+    return g
+
+
+def _with_gains(cfg, g, Ts):
     out = copy_config(cfg)
-    new, ok = solve_gains(cfg, fast=sample_rate is not None, margin=margin)
-    out["gains"].update(new)
-    if sample_rate is not None:
-        out["target"]["sample_period"] = 1.0 / sample_rate
-    report = dict(gains=new, margin=margin, solver_success=ok)
+    out["gains"].update(g)
+    out["target"]["sample_period"] = Ts
+    return out
+
+
+def _loop_rho(cfg, n_points=4):
+    from . import sampled
+    import piezoctl
+    return sampled.SampledLoop(piezoctl.build_model(cfg)).radius(cfg, cfg["target"]["sample_period"], n_points)
+
+
+def search_k_pd(cfg, Ts, margin=MARGIN, shrink=4.0, max_tries=12, refine=4):
+    """Largest k_pd (from the configured one, down by *shrink*, then bisected in log)
+    whose gains_for_k_pd are sampled-stable at Ts; returns (gains or None, trace)."""
+    trace, k_hi, k_lo, g_lo = [], None, None, None
+    k = cfg["gains"]["k_pd"]
+    for _ in range(max_tries):
+        g = gains_for_k_pd(cfg, k, margin)
+        rho = _loop_rho(_with_gains(cfg, g, Ts))
+        trace.append((k, rho))
+        if rho < 1:
+            k_lo, g_lo = k, g
+            break
+        k_hi, k = k, k / shrink
+    if g_lo is None:
+        return None, trace
+    for _ in range(refine if k_hi is not None else 0):
+        k = (k_lo * k_hi) ** 0.5
+        g = gains_for_k_pd(cfg, k, margin)
+        rho = _loop_rho(_with_gains(cfg, g, Ts))
+        trace.append((k, rho))
+        if rho < 1:
+            k_lo, g_lo = k, g
+        else:
+            k_hi = k
+    return g_lo, trace
+
+
+def tune(cfg, sample_rate=None, margin=MARGIN):
+    """Return (new cfg, report dict). report["ok"] is False with report["conflict"] when no gains work.
+
+    Without a sample rate: ipopt, gains near the configured ones (eps fixed).
+    With one: the largest k_pd whose minimal gains (gains_for_k_pd) are stable in
+    sampled data at that rate (search_k_pd), then the full checks.
+    """
+    if sample_rate is None:
+        out = copy_config(cfg)
+        new, ok = solve_gains(cfg, fast=False, margin=margin)
+        out["gains"].update(new)
+        report = dict(gains=new, margin=margin, solver_success=ok)
+    else:
+        Ts = 1.0 / sample_rate
+        new, trace = search_k_pd(cfg, Ts, margin)
+        report = dict(margin=margin, search=[dict(k_pd=k, rho=r) for k, r in trace])
+        if new is None:
+            out = _with_gains(cfg, gains_for_k_pd(cfg, trace[-1][0], margin), Ts)
+            report.update(ok=False, gains=out["gains"], conflict=[
+                f"C1-C4 with margin {margin:g} need k_pd + b/(kc) > young_weight/2 and K_pr > 3/2 + 1/(2 young_weight): "
+                f"no k_pd in [{trace[-1][0]:.3g}, {trace[0][0]:.3g}] also gives sampled-data stability at "
+                f"{sample_rate:g} Hz (loop spectral radius {min(r for _, r in trace):.4g} at best)"])
+            return out, report
+        out = _with_gains(cfg, new, Ts)
+        report.update(gains=new, solver_success=True)
     rep = gains.check_gains(out)
     report["conditions"] = rep["conditions"]
-    failing = [c["name"] for c in rep["conditions"] if c["margin"] < margin and c["kind"] == "lyapunov"]
+    failing = [c["name"] for c in rep["conditions"] if c["margin"] < margin * (1 - 1e-6) and c["kind"] == "lyapunov"]
     failing += [c["name"] for c in rep["conditions"] if not c["holds"] and c["kind"] == "assumption"]
-    if failing or not ok:
+    if failing or not report["solver_success"]:
         report.update(ok=False, conflict=failing or ["solver did not converge"])
         return out, report
     if sample_rate is not None:
@@ -78,8 +165,7 @@ def tune(cfg, sample_rate=None, margin=MARGIN):
         report["sampled"] = dict(Ts=1.0 / sample_rate, rho=s["configured_rho"], max_stable_Ts=s["max_stable_Ts"])
         if not s["configured_stable"]:
             report.update(ok=False, conflict=[
-                "C1 (k_pd > 1/2 - b/(kc), margin %g)" % margin,
-                "sampled-data stability at %g Hz (spectral radius %.4g; largest stable Ts %s s)"
+                "sampled-data stability at %g Hz over all frozen sets (spectral radius %.4g; largest stable Ts %s s)"
                 % (sample_rate, s["configured_rho"], s["max_stable_Ts"])])
             return out, report
     report["ok"] = True

@@ -1,0 +1,62 @@
+"""``piezoctl simulate``: compensated loop + baseline, Figs. 1-5, metrics.json.
+
+Exit 0 when both runs complete, 1 when a run diverges or the solver gives up
+(metrics.json still written, with "diverged"/"solver_failed"), 2 on bad config
+(raised as ConfigError before anything is written).
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+from piezoctl.config import load_config
+from piezoctl.jsonio import write_json_atomic
+
+
+def _nullify(obj):
+    """JSON cannot hold inf/nan: write them as null (not as strings)."""
+    if isinstance(obj, dict):
+        return {k: _nullify(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_nullify(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):
+        return _nullify(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def run(cfg, out_dir, loop="continuous", duration=None, progress=sys.stderr):
+    """Run both loops (baseline only for continuous), write figures + metrics; return (rc, metrics)."""
+    from piezoctl import figures, simulate as sim
+    import piezoctl
+    M = piezoctl.build_model(cfg)
+    comp = sim.simulate(cfg, loop=loop, duration=duration, model=M, progress=progress)
+    base = sim.simulate(cfg, loop="continuous", duration=duration, compensated=False, model=M,
+                        progress=progress)
+    os.makedirs(out_dir, exist_ok=True)
+    label = f"({loop} loop)"
+    figures.all_figures(comp, base, out_dir, label)
+    m = dict(loop=loop, duration=comp.t[-1], compensated=sim.metrics(comp), baseline=sim.metrics(base),
+             rms_ratio_per_period=sim.rms_ratio(comp, base),
+             divergence_rule=f"non-finite state or |y| > {sim.DIVERGENCE_Y_FACTOR:g} x reference amplitude")
+    write_json_atomic(os.path.join(out_dir, "metrics.json"), _nullify(m))
+    failed = any(r.diverged or r.solver_failed for r in (comp, base))
+    return (1 if failed else 0), m
+
+
+def cmd_simulate(args):
+    cfg = load_config(args.config)  # ConfigError -> exit 2 before any output exists
+    if args.duration is not None and not (args.duration > 0 and math.isfinite(args.duration)):
+        from piezoctl.config import ConfigError
+        raise ConfigError("simulation.duration", f"--duration must be > 0, got {args.duration}")
+    rc, m = run(cfg, args.out, args.loop, args.duration)
+    for k in ("compensated", "baseline"):
+        r = m[k]
+        if r["diverged"]:
+            print(f"piezoctl simulate: {k} run diverged at t={r['t_diverged']}", file=sys.stderr)
+        if r["solver_failed"]:
+            print(f"piezoctl simulate: {k} run: solver failed: {r['solver_message']}", file=sys.stderr)
+    print(f"wrote {args.out}/metrics.json and figures", file=sys.stderr)
+    return rc
