@@ -112,6 +112,154 @@ def casadi_dump(fun: ca.Function, real: str) -> str:
     return g.dump()
 
 
+# ------------------------------------------------------------------ controller tape emitter
+#
+# CasADi's C for an SX tape stores every comparison result as a real (0./1.), and
+# writes if_else(c, a, b) as (c?a:0) + (!c?b:0): a float add, a negation and two
+# float truth tests (which -Wfloat-equal forces into two compares each) per
+# select. The emitter below prints the same tape instruction for instruction,
+# but with comparison/logic results as int locals and that add-of-two-halves
+# pattern as one C select. It is a pure rewrite: every arithmetic operation of
+# the tape is emitted once, in tape order, with the same operands; the fused add
+# was a + 0 (exact), so the rounding -- and the error analysis of
+# tests/test_sil.py and codegen/pil.py on this very tape -- is unchanged.
+# One SSA local per operation; the compiler allocates registers.
+
+_BOOL_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_NOT: "!", ca.OP_AND: "&&", ca.OP_OR: "||",
+             ca.OP_EQ: "==", ca.OP_NE: "!="}
+_BIN = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
+_CALL1 = {ca.OP_SQ: "casadi_sq", ca.OP_FABS: "casadi_fabs", ca.OP_TANH: "tanh", ca.OP_EXP: "exp",
+          ca.OP_EXPM1: "expm1", ca.OP_SQRT: "sqrt"}
+_CALL2 = {ca.OP_FMIN: "casadi_fmin", ca.OP_FMAX: "casadi_fmax"}
+_SELECT = -1  # pseudo-op: (c ? a : b)
+
+
+def _const_lit(v: float) -> str:
+    """A constant as CasADi prints it ("1.", "5.0000000000000000e-01")."""
+    v = float(v)
+    if not np.isfinite(v):
+        raise ValueError("non-finite constant in generated C")
+    return f"{int(v)}." if v == int(v) and abs(v) < 2.0 ** 53 else f"{v:.16e}"
+
+
+def _tape_nodes(f: ca.Function):
+    """SSA form of f's tape: [(op, args, extra)], outputs [(i, j, node)]."""
+    nodes, work, outs = [], {}, []
+    for k in range(f.n_instructions()):
+        op, i, o = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_OUTPUT:
+            outs.append((o[0], o[1], work[i[0]]))
+            continue
+        if op == ca.OP_INPUT:
+            nodes.append((op, (), (i[0], i[1])))
+        elif op == ca.OP_CONST:
+            nodes.append((op, (), f.instruction_constant(k)))
+        else:
+            nodes.append((op, tuple(work[a] for a in i), None))
+        work[o[0]] = len(nodes) - 1
+    return nodes, outs
+
+
+def _fuse_selects(nodes):
+    """(c?a:0) + (!c?b:0) -> (c?a:b), in place; returns the number fused."""
+    n = 0
+    for k, (op, args, _) in enumerate(nodes):
+        if op != ca.OP_ADD:
+            continue
+        x, y = (nodes[a] for a in args)
+        if x[0] != ca.OP_IF_ELSE_ZERO or y[0] != ca.OP_IF_ELSE_ZERO:
+            continue
+        cx, cy = x[1][0], y[1][0]
+        if nodes[cy][0] == ca.OP_NOT and nodes[cy][1][0] == cx:
+            nodes[k] = (_SELECT, (cx, x[1][1], y[1][1]), None)
+        elif nodes[cx][0] == ca.OP_NOT and nodes[cx][1][0] == cy:
+            nodes[k] = (_SELECT, (cy, y[1][1], x[1][1]), None)
+        else:
+            continue
+        n += 1
+    return n
+
+
+def _live(nodes, outs):
+    """Nodes reachable from the outputs (fused halves and their negations drop out)."""
+    live, todo = set(), [n for _, _, n in outs]
+    while todo:
+        k = todo.pop()
+        if k not in live:
+            live.add(k)
+            todo += list(nodes[k][1])
+    return live
+
+
+def tape_c_body(f: ca.Function) -> str:
+    """C statements evaluating f's tape (arg/res as in CasADi's calling convention)."""
+    nodes, outs = _tape_nodes(f)
+    _fuse_selects(nodes)
+    live = _live(nodes, outs)
+    is_bool = [op in _BOOL_OPS for op, _, _ in nodes]
+
+    def name(k):
+        return f"{'b' if is_bool[k] else 'r'}{k}"
+
+    def truth(k):  # a C int expression that is the truth of node k (NaN is true, as in C)
+        return name(k) if is_bool[k] else f"!({name(k)}>=0 && {name(k)}<=0)"
+
+    def real(k):
+        if nodes[k][0] == ca.OP_INPUT:  # read at each use: a re-load is cheaper than a spill
+            return "arg[{}][{}]".format(*nodes[k][2])
+        return f"({name(k)}?1.:0.)" if is_bool[k] else name(k)
+
+    stores = {}
+    for i, j, k in outs:  # each output is stored right after it is computed (short live ranges)
+        stores.setdefault(k, []).append(f"  res[{i}][{j}]={{}};".format(real(k)))
+    lines = []
+    for k, (op, a, extra) in enumerate(nodes):
+        if k not in live:
+            continue
+        if op == ca.OP_INPUT:  # no local: read at each use (see real())
+            lines += stores.get(k, [])
+            continue
+        elif op == ca.OP_CONST:
+            e = _const_lit(extra)
+        elif op in _BIN:
+            e = f"({real(a[0])}{_BIN[op]}{real(a[1])})"
+        elif op == ca.OP_NEG:
+            e = f"(-{real(a[0])})"
+        elif op == ca.OP_TWICE:
+            e = f"(2.*{real(a[0])})"
+        elif op in _CALL1:
+            e = f"{_CALL1[op]}({real(a[0])})"
+        elif op in _CALL2:
+            e = f"{_CALL2[op]}({real(a[0])},{real(a[1])})"
+        elif op in (ca.OP_LT, ca.OP_LE):
+            e = f"({real(a[0])}{_BOOL_OPS[op]}{real(a[1])})"
+        elif op in (ca.OP_EQ, ca.OP_NE):  # -Wfloat-equal: x == y as x >= y && x <= y
+            eq = f"({real(a[0])}>={real(a[1])} && {real(a[0])}<={real(a[1])})"
+            e = eq if op == ca.OP_EQ else f"(!{eq})"
+        elif op == ca.OP_NOT:
+            e = f"(!{name(a[0])})" if is_bool[a[0]] else f"({name(a[0])}>=0 && {name(a[0])}<=0)"
+        elif op in (ca.OP_AND, ca.OP_OR):
+            e = f"({truth(a[0])}{_BOOL_OPS[op]}{truth(a[1])})"
+        elif op == ca.OP_IF_ELSE_ZERO:
+            e = f"({truth(a[0])}?{real(a[1])}:0)"
+        elif op == _SELECT:
+            e = f"({truth(a[0])}?{real(a[1])}:{real(a[2])})"
+        else:
+            raise ValueError(f"tape emitter: unsupported CasADi operation {op}")
+        lines.append(f"  const {'int' if is_bool[k] else 'casadi_real'} {name(k)}={e};")
+        lines += stores.get(k, [])
+    return "\n".join(lines)
+
+
+def emit_kernel(dump: str, f: ca.Function) -> str:
+    """CasADi's dump with the body of its tape function replaced by :func:`tape_c_body`."""
+    m = re.search(r"(static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
+                  r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)(.*?)(\n  return 0;\n\})", dump, flags=re.S)
+    if not m or dump.count("static int casadi_f") != 1:
+        raise ValueError("tape emitter: CasADi dump does not have the expected single casadi_f0")
+    return dump[:m.start(2)] + tape_c_body(f) + dump[m.end(2):]
+
+
 # ------------------------------------------------------------------ header pieces
 def _layout_defines(L, prefix: str) -> str:
     out = []
@@ -380,7 +528,10 @@ def render(cfg, precisions=("float", "double")) -> dict:
         sfx, real, _ = PRECISIONS[prec]
         for key, base, store in (("controller_step", CTRL_KERNEL, kc), ("plant_step", PLANT_KERNEL, kp)):
             name = f"{base}_{sfx}"
-            dump = casadi_dump(kernel_function(M, key, name), real)
+            kf = kernel_function(M, key, name)
+            dump = casadi_dump(kf, real)
+            if key == "controller_step":  # the firmware step: typed selects (see emit_kernel)
+                dump = emit_kernel(dump, kf)
             store[prec] = (cgen_f32.postprocess(dump, name, real), cgen_f32.work_sizes(dump, name))
     files = {}
     line_maps = {}

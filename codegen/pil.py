@@ -144,6 +144,10 @@ def _arith(op, a, b, ea, eb):
         if op == "EXP":
             r = np.exp(a)
             return r, r * np.expm1(ea) + _libm_err(r)
+        if op == "EXPM1":
+            # d/da expm1(a) = exp(a): the propagated error is exp(a)*expm1(ea) at most
+            r = np.expm1(a)
+            return r, np.exp(a) * np.expm1(ea) + _libm_err(r)
         if op == "TANH":
             r = np.tanh(a)
             # tanh' = 1 - tanh^2 <= 1, and smaller away from 0
@@ -406,44 +410,48 @@ def _limits(S: Setup, x, meas, ref, rng, count):
 def _direction_reversal(S: Setup, x, meas, ref, rng, count):
     """States straddling v'_nn = 0 (jump of the k = 0 unit on v').
 
-    The switching surface is found on the model itself: with W_hat of that
-    unit set to 0, its next value is Ts*Gamma*Theta_j*tau_pe, nonzero iff the
-    unit is on; tau_pd_prev (which sets v'_nn through the tau_pd increment)
-    is bisected to the float32 neighbours around the switch.
+    With W_hat = 0 the network adds nothing, so the command increment
+    v_next - v has the sign of v'_nn (the clip to the amplifier limits keeps the
+    sign); y_dot_prev, which sets v'_nn through the tau_pd increment, is
+    bisected on that sign to the float32 neighbours around the switch. At
+    those neighbours the k = 0 unit is on on one side and off on the other.
     """
-    j_unit = S.M.layouts["x_ctrl"].index("W_hat").start + int(S.cfg["network"]["n_sigmoid"])
-    tp = S.M.layouts["x_ctrl"].index("tau_pd_prev").start
+    LX = S.M.layouts["x_ctrl"]
+    W = LX.index("W_hat")
+    tp = LX.index("y_dot_prev").start
+    iv = LX.index("v").start
     rows, kinds = [], []
 
-    def on(xv, m, r, t):
+    def up(xv, m, r, t):
         xt = xv.copy()
         xt[tp] = t
-        xn, _, _, sat = S.ctrl(xt, m, r, S.p_ctrl)
-        return float(np.asarray(xn)[j_unit, 0]) != 0.0, float(sat) > 0.5, xt
+        xn, v, _, sat = S.ctrl(xt, m, r, S.p_ctrl)
+        return float(v) > xt[iv], float(sat) > 0.5, xt
 
     for _ in range(40 * count):
         if len(rows) >= 2 * count:
             break
         j = rng.integers(len(x))
         xv = x[j].copy()
-        xv[j_unit] = 0.0
-        xv[S.M.layouts["x_ctrl"].index("primed").start] = 1.0
-        t_mid = xv[tp]
-        lo, hi = np.float32(t_mid - 1.0), np.float32(t_mid + 1.0)
-        s_lo, sat_lo, _ = on(xv, meas[j], ref[j], float(lo))
-        s_hi, sat_hi, _ = on(xv, meas[j], ref[j], float(hi))
-        if s_lo == s_hi or sat_lo or sat_hi:
+        xv[W] = 0.0
+        xv[LX.index("primed").start] = 1.0
+        lo, hi = np.float32(xv[tp] - 10.0), np.float32(xv[tp] + 10.0)
+        s_lo, s_hi = up(xv, meas[j], ref[j], float(lo))[0], up(xv, meas[j], ref[j], float(hi))[0]
+        if s_lo == s_hi:
             continue
         while np.nextafter(lo, hi) != hi:
             mid = np.float32((float(lo) + float(hi)) / 2)
             if mid in (lo, hi):
                 break
-            if on(xv, meas[j], ref[j], float(mid))[0] == s_lo:
+            if up(xv, meas[j], ref[j], float(mid))[0] == s_lo:
                 lo = mid
             else:
                 hi = mid
-        for t in (lo, hi):
-            rows.append((on(xv, meas[j], ref[j], float(t))[2], meas[j], ref[j]))
+        pair = [up(xv, meas[j], ref[j], float(t)) for t in (lo, hi)]
+        if any(sat for _, sat, _ in pair):
+            continue
+        for _, _, xt in pair:
+            rows.append((xt, meas[j], ref[j]))
             kinds.append("v'_nn reversal")
     return rows, kinds
 

@@ -84,6 +84,10 @@ SCHEMA: dict[str, dict[str, object]] = {
         "v_min": F, "v_max": F, "dv_max": F,
         "sample_period_min": F, "sample_period_max": F,
     },
+    "measurement": {
+        "noise_y": F, "noise_y_dot": F, "quant_y": F, "quant_y_dot": F,
+        "y_dot_source": ("str", ("measured", "differenced")), "seed": I,
+    },
 }
 TABLES = tuple(SCHEMA)
 
@@ -272,6 +276,10 @@ RULES: dict[str, dict[str, list]] = {
         "dv_max": [_gt(0)],
         # sample_period_min <= sample_period_max follows from the sample_period rules.
         "sample_period_min": [_gt(0)],
+    },
+    "measurement": {
+        "noise_y": [_ge(0)], "noise_y_dot": [_ge(0)], "quant_y": [_ge(0)], "quant_y_dot": [_ge(0)],
+        "seed": [_ge(0)],
     },
 }
 

@@ -106,12 +106,12 @@ def stage_build_model(ctx: Context):
 STAGES: list[Stage] = [
     Stage("validate config", lambda ctx: (True, f"hash {config_hash(ctx.cfg)}")),
     Stage("build symbolic model", stage_build_model),
-    Stage("generate", "piezoctl.codegen.stages:stage_generate"),
-    Stage("SIL", "piezoctl.codegen.stages:stage_sil"),
-    Stage("PIL", "piezoctl.codegen.stages:stage_pil"),
-    Stage("gain conditions", "piezoctl.verify.stages:stage_gain_conditions"),
-    Stage("stability", "piezoctl.verify.stages:stage_stability"),
-    Stage("simulate", "piezoctl.sim_stages:stage_simulate"),
+    Stage("generate", "piezoctl.stages:stage_generate"),
+    Stage("SIL", "piezoctl.stages:stage_sil"),
+    Stage("PIL", "piezoctl.stages:stage_pil"),
+    Stage("gain conditions", "piezoctl.stages:stage_gain_conditions"),
+    Stage("stability", "piezoctl.stages:stage_stability"),
+    Stage("simulate", "piezoctl.stages:stage_simulate"),
     Stage("report", "piezoctl.pipeline:stage_report"),
 ]
 
@@ -137,6 +137,8 @@ def _progress(i: int, n: int, name: str, verdict: str, seconds: float) -> None:
 def _verdict(res: StageResult) -> str:
     if res.status == "not-built":
         return "not built yet"
+    if res.status == "skip":
+        return f"SKIPPED: {res.key}"
     word = "pass" if res.status == "pass" else "FAIL"
     return f"{word}: {res.key}" if res.key else word
 
@@ -146,7 +148,7 @@ def run_stage(stage: Stage, ctx: Context) -> StageResult:
     try:
         fn = stage.resolve()
         ok, key = fn(ctx)
-        status = "pass" if ok else "fail"
+        status = "skip" if ok == "skip" else ("pass" if ok else "fail")
         key = _one_line(key)
     except NotBuilt:
         status, key = "not-built", ""

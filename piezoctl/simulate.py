@@ -45,7 +45,7 @@ DIVERGENCE_Y_FACTOR = 100.0
 OUTPUT_DT = 1e-3
 #: CVODES step budget per progress chunk; a Filippov sliding stall (see
 #: docs/reproduction.md) exhausts it instead of hanging the run.
-MAX_STEPS_PER_CHUNK = 2_000_000
+MAX_STEPS_PER_CHUNK = 100_000
 
 CT_SIGNALS = ("tau_pd", "tau_pd_dot", "v_dot", "F2_hat", "e_p", "r_p", "tau_pe", "e_2", "e_1", "S")
 BASE_SIGNALS = ("v", "v_dot", "e_p")
@@ -146,9 +146,9 @@ def _ct_setup(M, compensated):
 
 
 def _eval_signals(sigf, names, t, X):
-    out = np.array(sigf.map(len(t))(t[None, :], X.T))
-    n = len(names)
-    return {k: out[i] for i, k in enumerate(names)}, out[n:].T
+    sig, ref = sigf.map(len(t))(t[None, :], X.T)
+    sig = np.array(sig)
+    return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
 def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk):
@@ -262,7 +262,7 @@ def _run_sampled(M, step, Ts, duration, progress, decimate, block, mm):
     n_steps = int(round(duration / Ts))
     dec = max(1, min(decimate or max(1, int(round(OUTPUT_DT / Ts))), n_steps))
     inner = step.fold(dec)          # dec steps, keep the last state
-    outer = inner.mapaccum("outer", block)  # block outputs per call
+    outers = {}  # block outputs per call; the last, shorter call gets its own mapaccum
     nxp = M.layouts["x_plant"].size
     labels = M.layouts["x_plant"].labels() + M.layouts["x_ctrl"].labels()
     z = np.r_[0.0, M.x0("x_plant"), M.x0("x_ctrl"), M.x0("x_plant")[0]]
@@ -274,8 +274,10 @@ def _run_sampled(M, step, Ts, duration, progress, decimate, block, mm):
     done, w0 = 0, time.perf_counter()
     while done < n_out:
         m = min(block, n_out - done)
-        W = rng.standard_normal((2, dec * block)) if mm else np.zeros((2, dec * block))
-        Zc = np.array(outer(z, W)).T[:m]
+        if m not in outers:
+            outers[m] = inner.mapaccum("outer", m)
+        W = rng.standard_normal((2, dec * m)) if mm else np.zeros((2, dec * m))
+        Zc = np.array(outers[m](z, W)).T
         Xc = Zc[:, 1:-1]
         tc = Zc[:, 0] * Ts
         bad = _diverged_index(Xc, amp)

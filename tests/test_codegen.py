@@ -120,8 +120,12 @@ def test_cxx_header(tree):
 
 def test_cppcheck(tree):
     need("cppcheck")
+    # one preprocessor configuration (the plain C build; the only #ifdef is the
+    # extern "C" guard) and both cores: the generated kernels are long straight-line
+    # functions and cppcheck's value flow over every configuration takes minutes.
     proc = subprocess.run(["cppcheck", "--enable=warning,portability", "--error-exitcode=1", "-q",
-                           f"-I{tree / 'c'}", str(tree / "c")], capture_output=True, text=True)
+                           "--max-configs=1", "-j", "2", f"-I{tree / 'c'}", str(tree / "c")],
+                          capture_output=True, text=True)
     assert proc.returncode == 0 and not proc.stderr.strip(), proc.stderr
 
 

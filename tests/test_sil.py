@@ -49,7 +49,7 @@ GEN = None  # set by the session fixture below
 U = {"float": 2.0 ** -24, "double": 2.0 ** -53}
 FLOOR_UNIT = {"float": 2.0 ** -149, "double": 2.0 ** -1074}
 ROUNDED = {ca.OP_ADD: 1, ca.OP_SUB: 1, ca.OP_MUL: 1, ca.OP_DIV: 1, ca.OP_SQ: 1, ca.OP_TANH: 4,
-           ca.OP_EXP: 4, ca.OP_SQRT: 1, ca.OP_LOG: 4}
+           ca.OP_EXP: 4, ca.OP_EXPM1: 4, ca.OP_SQRT: 1, ca.OP_LOG: 4}
 SWITCHES = (ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE, ca.OP_FMIN, ca.OP_FMAX)
 EXACT = (ca.OP_NEG, ca.OP_TWICE, ca.OP_FABS, ca.OP_NOT, ca.OP_AND, ca.OP_OR, ca.OP_IF_ELSE_ZERO,
          ca.OP_FMIN, ca.OP_FMAX, ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE)

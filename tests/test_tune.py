@@ -11,11 +11,36 @@ def test_tune_no_rate_keeps_feasible_gains():
     assert rep["ok"] and all(c["margin"] >= tune.MARGIN for c in rep["conditions"] if c["kind"] == "lyapunov")
 
 
-def test_tune_fast_rate_conflict(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "piezoctl", "tune", "--sample-rate", "20000", "--out", "x.toml"],
+def test_tune_reports_conflict_and_writes_nothing(tmp_path):
+    """At 100 Hz no k_pd in the search gives sampled-data stability: exit 1, the
+    conflicting constraints named, no file."""
+    r = subprocess.run([sys.executable, "-m", "piezoctl", "tune", "--sample-rate", "100", "--out", "x.toml"],
                        cwd=tmp_path, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 1 and "C1" in r.stderr and "sampled-data" in r.stderr
+    assert r.returncode == 1 and "C1-C4" in r.stderr and "sampled-data stability at 100 Hz" in r.stderr
     assert not (tmp_path / "x.toml").exists()
+
+
+def test_gains_for_k_pd_meet_every_condition_with_margin():
+    """The closed-form minimal gains of the rate search satisfy C1-C4 with the margin."""
+    cfg = piezoctl.load_config()
+    for k_pd in (50.0, 0.5, 0.02, 1e-4):
+        g = tune.gains_for_k_pd(cfg, k_pd)
+        out = tune._with_gains(cfg, g, cfg["target"]["sample_period"])
+        conds = gains.lyapunov_conditions(out)
+        assert all(c["margin"] >= tune.MARGIN * (1 - 1e-6) for c in conds), (k_pd, conds)
+
+
+def test_mcu_20khz_config_is_feasible_and_sampled_stable():
+    """configs/mcu-20khz.toml (written by `piezoctl tune --sample-rate 20000`)."""
+    import os
+    import pytest
+    from piezoctl.verify import sampled
+    path = os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml")
+    cfg = piezoctl.load_config(path)
+    assert cfg["target"]["sample_period"] == 5e-5
+    assert gains.check_gains(cfg)["feasible"]
+    loop = sampled.SampledLoop(piezoctl.build_model(cfg))
+    assert loop.radius(cfg, 5e-5) < 1
 
 
 def test_candidate_config_passes():

@@ -1,0 +1,229 @@
+"""Stages 3-8 of ``piezoctl run``: thin adapters from the pipeline Context to the
+library functions of codegen/, verify/ and the simulator.
+
+Each returns ``(ok, key)`` and leaves its tables and figures in ``ctx.data`` for
+the report (``sections[stage name]``, ``figures``, ``claims``). No stage restates
+an equation: they call the generator, the checks and the simulator.
+"""
+from __future__ import annotations
+
+import glob
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from piezoctl.config import config_hash, dump_toml, load_config
+
+#: stages a missing toolchain skips (loudly) instead of failing, outside CI
+SKIP = "skip"
+
+
+def _section(ctx, name, **kw):
+    ctx.data.setdefault("sections", {}).setdefault(name, {}).update(kw)
+
+
+def _claim(ctx, claim, measured, verdict):
+    ctx.data.setdefault("claims", []).append((claim, measured, verdict))
+
+
+def _is_default(ctx) -> bool:
+    return config_hash(ctx.cfg) == config_hash(load_config(None))
+
+
+# ---------------------------------------------------------------- 3. generate
+def stage_generate(ctx):
+    """Default config with a ./generated tree: prove it current; otherwise generate
+    into DIR/generated (the SIL stage builds whichever was used)."""
+    from piezoctl.codegen import generate
+
+    repo_gen = Path("generated")
+    files = generate.render(ctx.cfg)
+    if _is_default(ctx) and (repo_gen / "c" / "piezo_ctrl.h").exists():
+        stale = generate.stale_files(repo_gen, files)
+        ctx.data["gen_dir"] = repo_gen
+        _section(ctx, "generate", rows=[("directory", str(repo_gen.resolve())), ("stale files", len(stale))],
+                 text="Default config: generated/ must be byte-identical to what the generator writes now.")
+        return (not stale), (f"generated/ current" if not stale else f"{len(stale)} stale: {', '.join(stale[:3])}")
+    out = Path(ctx.out) / "generated"
+    generate.write_tree(out, files)
+    ctx.data["gen_dir"] = out
+    _section(ctx, "generate", rows=[("directory", str(out)), ("files", len(files))])
+    return True, f"{len(files)} files in {out.name}/"
+
+
+# ---------------------------------------------------------------- 4. SIL
+def _sil_float(S, gen_dir, n):
+    from piezoctl.codegen import loader, pil
+
+    lib, _ = loader.open_host(gen_dir, "float")
+    vec = pil.replay_vectors(S, n)
+    rows = []
+    for x, meas, ref in zip(vec.x, vec.meas, vec.ref):
+        xn, v, tpd, sat = lib.kernel(x, meas, ref, S.p_ctrl)
+        rows.append(np.concatenate([[0.0], xn, [v, tpd, sat]]))
+    return pil.compare_replay(S, vec, np.array(rows, dtype=np.float64))
+
+
+def _sil_double_lockstep(M, gen_dir, n_steps):
+    """f64 C instance vs the model over a closed loop (model plant): max |dev|."""
+    from piezoctl.codegen import loader
+
+    lib, new = loader.open_host(gen_dir, "double")
+    inst = new()
+    xc0 = M.x0("x_ctrl")
+    assert inst.init(lib.params(M.p_ctrl, xc0)) == 0
+    F, LX = M.functions, M.layouts["x_ctrl"]
+    Ts = float(M.layouts["p_ctrl"].unpack(M.p_ctrl)["Ts"])
+    iv = LX.index("v").start
+    A, fr = M.cfg["reference"]["amplitude"], M.cfg["reference"]["frequency_hz"]
+    xp, xc, dev = M.x0("x_plant"), xc0, 0.0
+    for k in range(n_steps):
+        ref = np.asarray(F["reference"](k * Ts, A, fr)).ravel()[:3]
+        status, out = inst.step(xp[:2], ref)
+        xc_n, v, _, _ = (np.asarray(o).ravel() for o in F["controller_step"](xc, xp[:2], ref, M.p_ctrl))
+        dev = max(dev, float(np.max(np.abs(inst.state() - xc_n))), abs(float(out.v) - float(v[0])))
+        xp = np.asarray(F["plant_step"](xp, xc[iv], v[0], Ts, M.p_plant)).ravel()
+        xc = xc_n
+    return dev
+
+
+def stage_sil(ctx, n_vectors=300, n_steps=2000):
+    from piezoctl.codegen import host, pil
+
+    if not host.have("gcc"):
+        return False, "gcc not found (Debian package gcc)"
+    gen_dir = Path(ctx.data.get("gen_dir", "generated"))
+    S = pil.setup(ctx.cfg)
+    rep = _sil_float(S, gen_dir, n_vectors)
+    dev64 = _sil_double_lockstep(S.M, gen_dir, n_steps)
+    ok = rep.ok and dev64 <= 1e-12 * 1e3
+    _section(ctx, "SIL", rows=[
+        ("float32 vectors agreeing (tolerance + branch-flip rule)", f"{rep.passed}/{rep.n}"),
+        ("  of which accepted on a flipped branch", rep.flips),
+        ("  strict max |dev|/tol", f"{rep.max_rel_of_tol:.3g}"),
+        (f"float64 lockstep, {n_steps} closed-loop steps: max |C - model|", f"{dev64:.3g}")],
+        text="Host build of the generated C against the Python model (tests/test_sil.py has the "
+             "Hypothesis draws and the 1e5-step lockstep).")
+    return ok, f"f32 {rep.passed}/{rep.n} vectors, f64 max dev {dev64:.2g}"
+
+
+# ---------------------------------------------------------------- 5. PIL
+def _toolchain_missing():
+    from piezoctl.codegen import target
+
+    st = target.toolchain_status()
+    return [k for k, ok in st.items() if not ok]
+
+
+def stage_pil(ctx, n_vectors=1000):
+    from piezoctl.codegen import pil, target
+
+    missing = _toolchain_missing()
+    if missing:
+        msg = (f"SKIPPED: missing {', '.join(missing)}; install the Debian packages gcc-arm-none-eabi "
+               f"libnewlib-arm-none-eabi qemu-system-arm")
+        print(f"piezoctl run: PIL {msg}", flush=True)
+        if os.environ.get("CI") == "true":
+            return False, msg
+        ctx.data["skipped"] = ctx.data.get("skipped", []) + ["PIL"]
+        return SKIP, msg
+    res = pil.run_pil(ctx.cfg, n_vectors)
+    lp = res.loop
+    _section(ctx, "PIL", rows=[
+        ("replay vectors agreeing", f"{res.replay.passed}/{res.replay.n} ({res.replay.flips} branch flips)"),
+        ("closed loop on target: samples", lp.n),
+        ("  steps matching the model's one-step map", f"{lp.shadow_passed}/{lp.n}"),
+        ("  max |dy| vs model sampled loop", f"{lp.max_dev_y:.3g} (bound {lp.max_bound_y:.3g})"),
+        ("  max |dv| vs model sampled loop", f"{lp.max_dev_v:.3g} (bound {lp.max_bound_v:.3g})")],
+        text="qemu-system-arm -M mps2-an386 (Cortex-M4F), generated controller and plant step on the target.")
+    try:
+        from piezoctl.codegen import target_report
+        rep = target_report.measure(ctx.cfg, Path(ctx.out) / "target-build")
+        shutil.rmtree(Path(ctx.out) / "target-build", ignore_errors=True)
+        target_report.write_report(rep, Path(ctx.out))
+        _section(ctx, "PIL", table=(("resource", "value"), [
+            ("flash: controller + libm (B)", rep.flash_bytes), ("stack of one step (B)", rep.stack_bytes),
+            ("instructions / step", max(rep.instructions)), ("max loop rate, 168 MHz, 50 % (kHz)",
+                                                             f"{rep.max_rate_hz / 1e3:.1f}"),
+            ("no double-precision symbols", rep.double_free)]))
+        ok_res = rep.double_free
+    except target.ToolchainError as e:
+        _section(ctx, "PIL", text=f"target report failed: {e}")
+        ok_res = False
+    return (res.ok and ok_res), (f"replay {res.replay.passed}/{res.replay.n}, loop {lp.shadow_passed}/{lp.n}, "
+                                 f"max|dv| {lp.max_dev_v:.2g}")
+
+
+# ---------------------------------------------------------------- 6-7. verification
+def stage_gain_conditions(ctx):
+    from piezoctl.verify import gains
+
+    rep = gains.check_gains(ctx.cfg, ctx.model)
+    rows = [(c["name"], c["expression"], f"{c['value']:.5g}", f"{c['margin']:.3g}",
+             "holds" if c["holds"] else "FAILS") for c in rep["conditions"]]
+    failing = [c["name"] for c in rep["conditions"] if not c["holds"]]
+    _section(ctx, "gain conditions", table=(("condition", "expression", "worst-case value", "margin", "result"), rows),
+             text=gains.format_table(rep).split("\n\n", 1)[-1])
+    g = ctx.cfg["gains"]
+    _claim(ctx, "Theorem 1: the gains satisfy the four conditions after (47)",
+           "holds" if not failing else f"fails: {', '.join(failing)}",
+           "reproduced" if not failing else "not for this config")
+    return (not failing), ("all conditions hold" if not failing else "FAILS: " + ", ".join(failing))
+
+
+def stage_stability(ctx):
+    from piezoctl.verify import linear, sampled
+
+    ct = linear.ct_analysis(ctx.cfg, model=ctx.model)
+    sd = sampled.sampled_analysis(ctx.cfg, ctx.model, margins=True)
+    Ts = ctx.cfg["target"]["sample_period"]
+    rows = [("configured Ts (s)", f"{Ts:.3g}"), ("loop spectral radius at Ts", f"{sd['configured_rho']:.6g}"),
+            ("largest stable Ts, worst over projection-box vertices (s)", f"{sd['max_stable_Ts']}"),
+            ("largest stable Ts, nominal parameters (s)", f"{sd['max_stable_Ts_nominal']}")]
+    m = sd.get("margins") or {}
+    if m:
+        rows += [("gain margin (loop broken at v)", m.get("gain_margin")),
+                 ("phase margin (deg)", m.get("phase_margin_deg"))]
+    rows += [("continuous: worst spectral abscissa over points, branches, vertices (1/s)",
+              f"{ct['spectral_abscissa']:.4g}"),
+             ("continuous: fastest pole (rad/s)", f"{ct['fastest_pole']:.4g}"),
+             ("continuous: minimum damping", f"{ct['min_damping']:.3g}")]
+    _section(ctx, "stability", rows=rows, text=linear.DISCLAIMER)
+    _claim(ctx, "The controller is a practical design (the paper gives no sample rate)",
+           f"the configured gains are stable in sampled data only for Ts <= {sd['max_stable_Ts']} s",
+           "holds at that rate only")
+    return bool(sd["configured_stable"]), f"rho {sd['configured_rho']:.4g} at Ts {Ts:.3g} s; max stable Ts {sd['max_stable_Ts']}"
+
+
+# ---------------------------------------------------------------- 8. simulate
+def stage_simulate(ctx):
+    from piezoctl import sim_cli
+
+    out = Path(ctx.out) / "simulation"
+    rc, m = sim_cli.run(ctx.cfg, str(out), "continuous", None, progress=None)
+    figs = sorted(glob.glob(str(out / "*.png")))
+    ctx.data.setdefault("figures", {}).update({Path(f).stem: f for f in figs})
+    comp, base = m["compensated"], m["baseline"]
+    ratio = m.get("rms_ratio_per_period")
+    rows = [(k, comp.get(k)) for k in ("rms_e_p_per_period", "max_e_p_per_period", "max_abs_v", "max_abs_tau_pr",
+                                       "rms_e2", "wall_time_s") if k in comp]
+    rows += [("baseline " + k, base.get(k)) for k in ("rms_e_p_per_period", "max_e_p_per_period") if k in base]
+    rows.append(("RMS error ratio compensated/baseline per period", ratio))
+    _section(ctx, "simulate", rows=[(k, str(v)) for k, v in rows])
+    if ratio:
+        r = np.asarray([x for x in np.ravel(ratio) if x is not None], dtype=float)
+        if r.size:
+            better = bool(np.all(r < 1))
+            _claim(ctx, "Fig. 2 vs Fig. 1: tracking is much better with the compensator",
+                   f"RMS error ratio compensated/baseline per period {', '.join(f'{x:.3g}' for x in r)}",
+                   "reproduced" if better else "not reproduced")
+    g = comp.get("tau_hat_over_tau") or comp.get("tau_hat_gain")
+    if g is not None:
+        _claim(ctx, "Fig. 4: the observed tau_hat_pr tracks tau_pr",
+               f"|tau_hat/tau| = {g} (paper-notes point 3 predicts ~0.06 at 0.1 Hz); RMS e2 {comp.get('rms_e2')}",
+               "not reproduced" if (isinstance(g, (int, float)) and g < 0.5) else "see value")
+    diverged = comp.get("diverged") or base.get("diverged")
+    return (rc == 0), (f"RMS ratio {', '.join(f'{x:.3g}' for x in np.ravel(ratio) if x is not None)}"
+                       if ratio else ("diverged" if diverged else "done"))
