@@ -557,6 +557,7 @@ class ReplayResult:
     passed: int
     strict: int
     flips: int
+    main_branch: int = 0                           # agree on the model's own branch (no flip used)
     failures: list = field(default_factory=list)   # (index, kind, output, got, want, tol)
     max_rel_of_tol: float = 0.0                    # max |dev|/tol over strict outputs
     kinds: dict = field(default_factory=dict)
@@ -571,19 +572,55 @@ def _replay_outputs(rows: np.ndarray, nx: int):
     return rows[:, 0], rows[:, 1:1 + nx], rows[:, 1 + nx], rows[:, 2 + nx], rows[:, 3 + nx]
 
 
+def effective_map(M, n_extra: int):
+    """(P, labels): rows of P map [x_ctrl, extra outputs] to the effective state.
+
+    A compensated accumulator hi + res (symbolic.projection.accumulate) moves res
+    into hi on a threshold test; float and exact arithmetic may take the test
+    differently while hi + res is the same to rounding. The value the firmware
+    means is hi + res, so the comparison is made there (errors add: |P| @ tol).
+    """
+    L = M.layouts["x_ctrl"]
+    sl, n = L.slices(), L.size
+    rows, labels = [], []
+    for name, size in L.fields:
+        if name.endswith("_res") or name == "v_res":
+            continue
+        partner = {"v_acc": "v_res"}.get(name, name + "_res")
+        for i in range(size):
+            r = np.zeros(n + n_extra)
+            r[sl[name].start + i] = 1.0
+            if partner in sl:
+                r[sl[partner].start + i] = 1.0
+            rows.append(r)
+            labels.append(name if size == 1 else f"{name}[{i}]")
+    for j in range(n_extra):
+        r = np.zeros(n + n_extra)
+        r[n + j] = 1.0
+        rows.append(r)
+    return np.array(rows), labels
+
+
+def _eff(P, a, err=False):
+    return a @ (np.abs(P) if err else P).T
+
+
 def compare_replay(S: Setup, vec: Vectors, rows: np.ndarray) -> ReplayResult:
     nx = S.M.layouts["x_ctrl"].size
     status, xn, v, tpd, sat = _replay_outputs(rows, nx)
-    got = np.hstack([xn, v[:, None], tpd[:, None], sat[:, None]])
+    P, xlabels = effective_map(S.M, 3)
+    got = _eff(P, np.hstack([xn, v[:, None], tpd[:, None], sat[:, None]]))
     n = len(vec.x)
     B = f32_bound(S.ctrl, [vec.x, vec.meas, vec.ref, np.tile(S.p_ctrl, (n, 1))])
-    want, tol = np.hstack(B.values), np.hstack(B.errors)
+    want, tol = _eff(P, np.hstack(B.values)), _eff(P, np.hstack(B.errors), err=True)
     ok_alt = np.zeros(n, dtype=bool)
     for alt_val, alt_err in B.alt:
-        ok_alt |= within(got, np.hstack(alt_val), np.hstack(alt_err))
-    ok = (status == 0) & (within(got, want, tol) | (B.near & ok_alt))
-    labels = S.M.layouts["x_ctrl"].labels() + ["v", "tau_pd", "saturated"]
-    res = ReplayResult(n=n, passed=int(ok.sum()), strict=int((~B.near).sum()), flips=int(B.near.sum()))
+        ok_alt |= within(got, _eff(P, np.hstack(alt_val)), _eff(P, np.hstack(alt_err), err=True))
+    main = (status == 0) & within(got, want, tol)
+    ok = main | ((status == 0) & B.near & ok_alt)
+    labels = xlabels + ["v", "tau_pd", "saturated"]
+    res = ReplayResult(n=n, passed=int(ok.sum()), strict=int((~B.near).sum()), flips=int(B.near.sum()),
+                       main_branch=int(main.sum()))
     strict = ~B.near & (status == 0)
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(tol > 0, np.abs(got - want) / tol, np.where(got == want, 0.0, np.inf))
@@ -613,13 +650,17 @@ LOCKSTEP_OPS_PER_STEP = 64   #: tests/test_sil.py's per-step rounding budget (in
 CHECK_EVERY = 50             #: trajectory checkpoints (cost of the backward sweep)
 
 
-def _accept(got, B: Bound, outputs) -> tuple[np.ndarray, np.ndarray]:
-    """Row-wise: got matches the model or (near a surface) another branch."""
-    want = np.hstack([B.values[i] for i in outputs])
-    tol = np.hstack([B.errors[i] for i in outputs])
+def _accept(got, B: Bound, outputs, P=None) -> tuple[np.ndarray, np.ndarray]:
+    """Row-wise: got matches the model or (near a surface) another branch
+    (compared through P, the effective-state map, when given)."""
+    P = np.eye(got.shape[1]) if P is None else P
+    got = _eff(P, got)
+    want = _eff(P, np.hstack([B.values[i] for i in outputs]))
+    tol = _eff(P, np.hstack([B.errors[i] for i in outputs]), err=True)
     ok = within(got, want, tol)
     for alt_val, alt_err in B.alt:
-        ok |= B.near & within(got, np.hstack([alt_val[i] for i in outputs]), np.hstack([alt_err[i] for i in outputs]))
+        ok |= B.near & within(got, _eff(P, np.hstack([alt_val[i] for i in outputs])),
+                              _eff(P, np.hstack([alt_err[i] for i in outputs]), err=True))
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(tol > 0, np.abs(got - want) / tol, np.where(got == want, 0.0, np.inf))
     strict_ratio = np.where(B.near, 0.0, ratio.max(axis=1))
@@ -636,7 +677,7 @@ def shadow_check(S: Setup, xp0, xc0, rows, refs):
     xc = np.vstack([xc0, rows[:, npl:npl + nxc]])
     v = rows[:, npl + nxc]
     Bc = f32_bound(S.ctrl, [xc[:-1], xp[:-1, :2], refs, np.tile(S.p_ctrl, (n, 1))])
-    ok_c, r_c = _accept(np.hstack([xc[1:], v[:, None]]), Bc, (0, 1))
+    ok_c, r_c = _accept(np.hstack([xc[1:], v[:, None]]), Bc, (0, 1), effective_map(S.M, 1)[0])
     Bp = f32_bound(S.plant, [xp[:-1], xc[:-1, S.v_index:S.v_index + 1], v[:, None],
                              np.full((n, 1), S.Ts), np.tile(S.p_plant, (n, 1))])
     ok_p, r_p = _accept(xp[1:], Bp, (0,))

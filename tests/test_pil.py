@@ -125,10 +125,14 @@ def replay(setup, firmware):
 def test_replay_agrees_with_model(setup, replay):
     vec, rows = replay
     res = pil.compare_replay(setup, vec, rows)
-    print(f"\nreplay: {res.passed}/{res.n} agree, {res.strict} strict, {res.flips} branch flips accepted, "
+    print(f"\nreplay: {res.passed}/{res.n} agree ({res.main_branch} on the model branch), {res.strict} strict, {res.flips} branch flips accepted, "
           f"max strict |dev|/tol {res.max_rel_of_tol:.3f}; {res.kinds}")
     assert res.ok, res.failures
-    assert res.strict >= 300  # the strict comparison is not vacuous
+    # not vacuous: far from every switching surface (strict), or within the
+    # tolerance on the model's own branch. Accumulator transfer tests
+    # (|res| > 2^-12|hi|) make many vectors "near" although hi + res, the value
+    # compared, is continuous across them.
+    assert res.strict >= 150 and res.main_branch >= 900, (res.strict, res.main_branch)
     assert res.max_rel_of_tol <= 1.0
 
 
