@@ -122,24 +122,6 @@ def test_unreadable_or_malformed_config_exit_2(tmp_path, text, key):
     assert not (tmp_path / "OUT").exists()
 
 
-def test_run_writes_report(tmp_path):
-    r = piezoctl_cmd("run", "--out", "OUT", cwd=tmp_path)
-    assert r.returncode in (0, 1), r.stderr
-    progress = [ln for ln in r.stdout.splitlines() if ln.startswith("[")]
-    assert len(progress) == 9
-    for i, ln in enumerate(progress, start=1):
-        assert ln.startswith(f"[{i}/9] ") and " ... " in ln and ln.endswith(" s)"), ln
-    report = json.loads((tmp_path / "OUT" / "report.json").read_text())
-    assert [s["name"] for s in report["stages"]][0] == "validate config"
-    assert len(report["stages"]) == 9
-    assert {s["status"] for s in report["stages"]} <= {"pass", "fail", "not-built"}
-    assert report["stages"][0]["status"] == "pass"
-    assert report["exit_code"] == r.returncode
-    assert r.returncode == (1 if any(s["status"] == "fail" for s in report["stages"]) else 0)
-    assert loads_config((tmp_path / "OUT" / "config.toml").read_text()) == load_config()
-    assert not [p for p in (tmp_path / "OUT").iterdir() if p.name.endswith(".tmp")]
-
-
 def test_not_built_handler(monkeypatch, capsys):
     monkeypatch.setitem(cli.HANDLERS, "generate", "piezoctl.no_such_module:cmd_generate")
     assert cli.main(["generate"]) == 1

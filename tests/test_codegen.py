@@ -118,6 +118,7 @@ def test_cxx_header(tree):
               f"-I{tree / 'c'}", tree / "c" / "piezo_ctrl.h"], "g++ header")
 
 
+@pytest.mark.slow  # minutes: cppcheck's value flow over the long straight-line kernels; .ci/run runs -m slow
 def test_cppcheck(tree):
     need("cppcheck")
     # one preprocessor configuration (the plain C build; the only #ifdef is the

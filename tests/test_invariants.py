@@ -13,6 +13,8 @@ Failures shrink to short breakpoint lists and a few named rule calls.
 """
 import math
 
+import os
+
 import numpy as np
 import pytest
 from hypothesis import example, given, note, settings, strategies as st
@@ -96,6 +98,36 @@ class ProjectionMachine(RuleBasedStateMachine):
 
 TestProjectionMachine = ProjectionMachine.TestCase
 TestProjectionMachine.settings = settings(settings(), stateful_step_count=STEPS)
+
+
+class CStepper(inv.ModelStepper):
+    """The generated C (double build, host) as the machine's firmware step.
+
+    The C has no stand-alone projection entry point: ``project`` stays the
+    model's block; ``controller`` is the generated kernel, so every projected
+    update inside the firmware step is the C's. (The float build rounds the
+    bounds to float32; its box is checked by the SIL/PIL tolerance tests.)"""
+
+    name = "generated C (double)"
+
+    def __init__(self, M):
+        super().__init__(M)
+        from piezoctl.codegen import host, loader
+        if not host.have("gcc"):
+            pytest.skip("gcc not found (Debian package gcc): cannot build the generated C")
+        gen = os.path.join(os.path.dirname(__file__), "..", "generated")
+        self._lib = loader.HostLib(host.shared_lib(gen, "double"), "double", gen)
+
+    def controller(self, x, meas, ref, p_ctrl):
+        return np.asarray(self._lib.kernel(x, meas, ref, p_ctrl)[0], dtype=float)
+
+
+class ProjectionMachineC(ProjectionMachine):
+    make_stepper = staticmethod(CStepper)
+
+
+TestProjectionMachineC = ProjectionMachineC.TestCase
+TestProjectionMachineC.settings = settings(settings(), stateful_step_count=STEPS)
 
 
 def _at(name, i, side):
