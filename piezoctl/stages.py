@@ -192,9 +192,12 @@ def stage_stability(ctx):
              ("continuous: minimum damping", f"{ct['min_damping']:.3g}")]
     _section(ctx, "stability", rows=rows, text=linear.DISCLAIMER)
     _claim(ctx, "The controller is a practical design (the paper gives no sample rate)",
-           f"the configured gains are stable in sampled data only for Ts <= {sd['max_stable_Ts']} s",
+           f"the configured gains are stable in sampled data only for Ts <= {sd['max_stable_Ts']:.3g} s"
+           if sd["max_stable_Ts"] else "no stable Ts in [1e-8, 1e-2] s",
            "holds at that rate only")
-    return bool(sd["configured_stable"]), f"rho {sd['configured_rho']:.4g} at Ts {Ts:.3g} s; max stable Ts {sd['max_stable_Ts']}"
+    mts = sd["max_stable_Ts"]
+    return bool(sd["configured_stable"]), (f"rho {sd['configured_rho']:.9g} at Ts {Ts:.3g} s; largest stable Ts "
+                                           + (f"{mts:.3g} s" if mts else "none in [1e-8, 1e-2] s"))
 
 
 # ---------------------------------------------------------------- 8. simulate
@@ -207,11 +210,18 @@ def stage_simulate(ctx):
     ctx.data.setdefault("figures", {}).update({Path(f).stem: f for f in figs})
     comp, base = m["compensated"], m["baseline"]
     ratio = m.get("rms_ratio_per_period")
-    rows = [(k, comp.get(k)) for k in ("rms_e_p_per_period", "max_e_p_per_period", "max_abs_v", "max_abs_tau_pr",
-                                       "rms_e2", "wall_time_s") if k in comp]
-    rows += [("baseline " + k, base.get(k)) for k in ("rms_e_p_per_period", "max_e_p_per_period") if k in base]
-    rows.append(("RMS error ratio compensated/baseline per period", ratio))
-    _section(ctx, "simulate", rows=[(k, str(v)) for k, v in rows])
+    rows = []
+    for run, r in (("compensated", comp), ("baseline", base)):
+        for per in r.get("periods", []):
+            rows.append((f"{run}: RMS / max |e_p| over [{per['t0']:g}, {per['t1']:g}] s",
+                         f"{per['rms_e']:.4g} / {per['max_abs_e']:.4g}"))
+        rows += [(f"{run}: max |v|", f"{r.get('max_abs_v'):.4g}"), (f"{run}: max |tau_pr|", f"{r.get('max_abs_tau_pr'):.4g}"),
+                 (f"{run}: wall time (s)", f"{r.get('wall_time_s'):.3g}")]
+    rows += [("RMS observer error e2 = tau_pr - tau_hat_pr", f"{comp.get('rms_e2'):.4g} (RMS tau_pr {comp.get('rms_tau_pr'):.4g})"),
+             ("least-squares gain of tau_hat on tau", f"{comp.get('tau_hat_over_tau_gain'):.3g}"),
+             ("RMS error ratio compensated / baseline, per period after the first", str(ratio))]
+    _section(ctx, "simulate", rows=rows, text="Continuous loop, the paper's scenario y_d = 3 sin(0.2 pi t); "
+             "baseline = the same (44)-(45) driving v = tau_pd (docs/equations.md).")
     if ratio:
         r = np.asarray([x for x in np.ravel(ratio) if x is not None], dtype=float)
         if r.size:
@@ -219,11 +229,12 @@ def stage_simulate(ctx):
             _claim(ctx, "Fig. 2 vs Fig. 1: tracking is much better with the compensator",
                    f"RMS error ratio compensated/baseline per period {', '.join(f'{x:.3g}' for x in r)}",
                    "reproduced" if better else "not reproduced")
-    g = comp.get("tau_hat_over_tau") or comp.get("tau_hat_gain")
+    g = comp.get("tau_hat_over_tau_gain")
     if g is not None:
         _claim(ctx, "Fig. 4: the observed tau_hat_pr tracks tau_pr",
-               f"|tau_hat/tau| = {g} (paper-notes point 3 predicts ~0.06 at 0.1 Hz); RMS e2 {comp.get('rms_e2')}",
-               "not reproduced" if (isinstance(g, (int, float)) and g < 0.5) else "see value")
+               f"least-squares gain of tau_hat on tau {g:.3g}, RMS e2 {comp.get('rms_e2'):.3g} vs RMS tau "
+               f"{comp.get('rms_tau_pr'):.3g} (paper-notes point 3 predicts |tau_hat/tau| ~ 0.06 at 0.1 Hz)",
+               "not reproduced" if abs(g) < 0.5 else "reproduced")
     diverged = comp.get("diverged") or base.get("diverged")
     return (rc == 0), (f"RMS ratio {', '.join(f'{x:.3g}' for x in np.ravel(ratio) if x is not None)}"
                        if ratio else ("diverged" if diverged else "done"))
