@@ -9,6 +9,19 @@ Python API::
 """
 __version__ = "0.1.0"
 
+# Run from a source checkout (``python -m piezoctl`` in the repo root, without an
+# install), piezoctl.symbolic/.codegen/.verify live beside this folder, not in it:
+# the installed layout maps them through setuptools package-dir. Extend the package
+# path to the checkout root then, and only then.
+import os as _os
+
+_root = _os.path.dirname(_os.path.dirname(_os.path.abspath(__file__)))
+if (not _os.path.isdir(_os.path.join(_os.path.dirname(_os.path.abspath(__file__)), "symbolic"))
+        and _os.path.isfile(_os.path.join(_root, "symbolic", "model.py"))
+        and _os.path.isfile(_os.path.join(_root, "pyproject.toml"))):
+    __path__.append(_root)
+del _os, _root
+
 
 def load_config(path=None):
     """Load and validate a config (the embedded default when *path* is None)."""

@@ -100,14 +100,17 @@ def _loop_rho(cfg, n_points=4):
     return sampled.SampledLoop(piezoctl.build_model(cfg)).radius(cfg, cfg["target"]["sample_period"], n_points)
 
 
-def search_k_pd(cfg, Ts, margin=MARGIN, shrink=4.0, max_tries=12, refine=4):
+TS_MARGIN = 1.0  #: stability demanded at TS_MARGIN * Ts (2.0 finds nothing at 20 kHz: docs/verification.md)
+
+
+def search_k_pd(cfg, Ts, margin=MARGIN, shrink=4.0, max_tries=12, refine=4, ts_margin=TS_MARGIN):
     """Largest k_pd (from the configured one, down by *shrink*, then bisected in log)
-    whose gains_for_k_pd are sampled-stable at Ts; returns (gains or None, trace)."""
+    whose gains_for_k_pd are sampled-stable at ts_margin*Ts; returns (gains or None, trace)."""
     trace, k_hi, k_lo, g_lo = [], None, None, None
     k = cfg["gains"]["k_pd"]
     for _ in range(max_tries):
         g = gains_for_k_pd(cfg, k, margin)
-        rho = _loop_rho(_with_gains(cfg, g, Ts))
+        rho = _loop_rho(_with_gains(cfg, g, ts_margin * Ts))
         trace.append((k, rho))
         if rho < 1:
             k_lo, g_lo = k, g
@@ -118,7 +121,7 @@ def search_k_pd(cfg, Ts, margin=MARGIN, shrink=4.0, max_tries=12, refine=4):
     for _ in range(refine if k_hi is not None else 0):
         k = (k_lo * k_hi) ** 0.5
         g = gains_for_k_pd(cfg, k, margin)
-        rho = _loop_rho(_with_gains(cfg, g, Ts))
+        rho = _loop_rho(_with_gains(cfg, g, ts_margin * Ts))
         trace.append((k, rho))
         if rho < 1:
             k_lo, g_lo = k, g
@@ -132,7 +135,7 @@ def tune(cfg, sample_rate=None, margin=MARGIN):
 
     Without a sample rate: ipopt, gains near the configured ones (eps fixed).
     With one: the largest k_pd whose minimal gains (gains_for_k_pd) are stable in
-    sampled data at that rate (search_k_pd), then the full checks.
+    sampled data at TS_MARGIN*Ts (search_k_pd), then the full checks at the rate.
     """
     if sample_rate is None:
         out = copy_config(cfg)
