@@ -36,10 +36,13 @@ def run(cfg, out_dir, loop="continuous", duration=None, progress=sys.stderr):
     base = sim.simulate(cfg, loop="continuous", duration=duration, compensated=False, model=M,
                         progress=progress)
     os.makedirs(out_dir, exist_ok=True)
-    label = f"({loop} loop)"
+    Ts = cfg["target"]["sample_period"]
+    # figures say which loop produced them: the sampled loop is the firmware at Ts
+    label = "(continuous loop)" if loop == "continuous" else f"(sampled firmware loop, Ts = {Ts:g} s)"
     figures.all_figures(comp, base, out_dir, label)
     m = dict(loop=loop, duration=comp.t[-1], compensated=sim.metrics(comp), baseline=sim.metrics(base),
              rms_ratio_per_period=sim.rms_ratio(comp, base),
+             baseline_loop="continuous (baseline_ct: no sampled baseline exists)",
              divergence_rule=f"non-finite state or |y| > {sim.DIVERGENCE_Y_FACTOR:g} x reference amplitude")
     write_json_atomic(os.path.join(out_dir, "metrics.json"), _nullify(m))
     failed = any(r.diverged or r.solver_failed for r in (comp, base))

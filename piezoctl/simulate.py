@@ -6,7 +6,8 @@ continuous (default)
     ``closed_loop_ct`` (compensated) or ``baseline_ct`` ("without compensator":
     the same adaptive controller (44)-(45) with v = tau_pd, no observer, no
     network), integrated by CVODES (BDF, Newton with the exact CasADi Jacobian)
-    over output intervals.  It is the paper's loop and does not depend on Ts,
+    over output intervals; 1-ms intervals where CVODES stalls on the Filippov
+    sliding surface v'_nn = 0 are redone by linearly implicit Euler (_CtStepper).  It is the paper's loop and does not depend on Ts,
     which is why it is the default: the paper's figures come from a
     continuous-time design.  The loop is stiff (eigenvalues to ~-1.7e6 rad/s
     next to ~0.1 rad/s), hence an implicit method with an exact Jacobian.
@@ -43,9 +44,20 @@ DIVERGENCE_Y_FACTOR = 100.0
 #: output sample spacing of the continuous loop (s); 1 ms resolves the 0.1 Hz
 #: reference (and its error) at 10^4 points per period.
 OUTPUT_DT = 1e-3
-#: CVODES step budget per progress chunk; a Filippov sliding stall (see
-#: docs/reproduction.md) exhausts it instead of hanging the run.
-MAX_STEPS_PER_CHUNK = 100_000
+#: CVODES step budget per 1-ms output interval. A smooth interval needs < 100
+#: steps (measured: <= 1231 per 0.1 s); a Filippov chatter stall near v'_nn = 0
+#: takes ~1e9 steps/s (docs/reproduction.md), so the budget detects it cheaply.
+STALL_STEPS = 1000
+#: the baseline's per-interval budget (see _simulate_ct)
+BASELINE_STALL_STEPS = 100_000
+#: budget of the single-interval retries (a restarted smooth interval needs < 100)
+RETRY_STEPS = 300
+#: consecutive good single intervals after which whole chunks are tried again
+FINE_OK = 100
+#: longest run of LIE intervals between two CVODES retries inside a stall
+MAX_BACKOFF = 32
+#: step of the linearly implicit Euler fallback over a stalled interval (s)
+SLIDE_H = 1e-5
 
 CT_SIGNALS = ("tau_pd", "tau_pd_dot", "v_dot", "F2_hat", "e_p", "r_p", "tau_pe", "e_2", "e_1", "S")
 BASE_SIGNALS = ("v", "v_dot", "e_p")
@@ -65,6 +77,12 @@ class Measurement:
     quant_y_dot: float = 0.0
     y_dot_source: str = "measured"
     seed: int = 0
+
+    @classmethod
+    def from_config(cls, cfg):
+        """The validated [measurement] table (piezoctl.config checks types and ranges)."""
+        t = cfg.get("measurement", {})
+        return cls(**{k: t[k] for k in cls.__dataclass_fields__ if k in t})
 
     def active(self):
         return (self.noise_y or self.noise_y_dot or self.quant_y or self.quant_y_dot
@@ -151,35 +169,123 @@ def _eval_signals(sigf, names, t, X):
     return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
-def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk):
+class _CtStepper:
+    """CVODES over output intervals with a linearly implicit Euler fallback for stalls.
+
+    The compensated loop is a Filippov system (the k = 0 jump unit is a step in
+    v'_nn): near a direction reversal CVODES chatters across v'_nn = 0 with
+    steps of ~1e-9 s and never reaches the next output. An interval whose
+    CVODES call exhausts ``STALL_STEPS`` is redone by fixed-step linearly
+    implicit Euler, x+ = x + (I - hJ)^-1 h f(x): A-stable on the 1e6 rad/s
+    modes, always defined across the discontinuity (it chatters at the step
+    scale, an O(h) time-stepping approximation of the Filippov solution).
+    """
+
+    def __init__(self, x, t, ode, rtol, atol, n_chunk, slide_h=SLIDE_H, stall_steps=STALL_STEPS):
+        t_off = ca.SX.sym("t_off")  # one integrator per grid: time enters as t_off + t
+        dae = dict(x=x, t=t, p=t_off, ode=ca.substitute(ode, t, t + t_off))
+        # the stall is expected and reported in the stats: no SUNDIALS warning spam
+        opts = dict(reltol=rtol, abstol=atol, max_num_steps=stall_steps, disable_internal_warnings=True)
+        # (CasADi jit of the RHS was measured: 25.2 s vs 25.5 s end to end for the 20 s
+        # run, compile time included, so the VM is used: no C files at all.)
+        self.grid = OUTPUT_DT * np.arange(1, n_chunk + 1)
+        self.wait, self.backoff, self.fine_ok = 0, 1, FINE_OK
+        self.h, self.n_lie = slide_h, int(round(OUTPUT_DT / slide_h))
+        self.chunk = ca.integrator("ct_chunk", "cvodes", dae, 0.0, self.grid, opts)
+        self.one = ca.integrator("ct_one", "cvodes", dae, 0.0, [OUTPUT_DT],
+                                 dict(opts, max_num_steps=min(RETRY_STEPS, stall_steps)))
+        self.lie = _lie_block(x, t, ode, slide_h, self.n_lie)
+        self.stats = dict(nsteps=0, nfevals=0, njacevals=0, netfails=0, nncfails=0, chunks=0,
+                          failed_cvodes_calls=0, stalled_intervals=0, lie_steps=0, lie_step_s=slide_h,
+                          stall_windows=[])
+
+    def _count(self, I):
+        st = I.stats()
+        for a, b in (("nsteps", "nsteps"), ("nfevals", "nfevals"), ("njacevals", "n_call_jacF"),
+                     ("netfails", "netfails"), ("nncfails", "nncfails")):
+            self.stats[a] += int(st.get(b, 0))
+
+    def run_chunk(self, xk, tk, m):
+        """States at tk + grid[:r], 1 <= r <= m: one CVODES call over m intervals, or, in
+        or after a stall, single intervals until FINE_OK consecutive CVODES successes."""
+        if self.fine_ok >= FINE_OK:
+            try:
+                Xc = np.array(self.chunk(x0=xk, p=tk)["xf"]).T[:m]
+                self._count(self.chunk)
+                self.stats["chunks"] += 1
+                return Xc
+            except RuntimeError:  # a stall somewhere in the chunk: redo it finely
+                self.stats["failed_cvodes_calls"] += 1
+                self.fine_ok = 0
+        rows = []
+        for i in range(m):
+            xk = self.interval(xk, tk + i * OUTPUT_DT)
+            rows.append(xk)
+            if self.fine_ok >= FINE_OK:
+                break
+        return np.array(rows)
+
+    def interval(self, xk, tk):
+        """One output interval: CVODES, unless inside a stall (then LIE with backoff).
+
+        After a failed retry the next retry waits twice as many intervals (up to
+        ``MAX_BACKOFF``): a failing CVODES call costs RETRY_STEPS chattering steps,
+        more than the LIE interval itself.
+        """
+        if self.wait == 0:
+            try:
+                xn = np.array(self.one(x0=xk, p=tk)["xf"]).ravel()
+                self._count(self.one)
+                self.backoff = 1
+                self.fine_ok += 1
+                return xn
+            except RuntimeError:
+                self.stats["failed_cvodes_calls"] += 1
+                self.wait, self.backoff = self.backoff, min(2 * self.backoff, MAX_BACKOFF)
+        self.wait -= 1
+        self.fine_ok = 0
+        z = np.array(self.lie(np.r_[xk, tk]))[:, -1]
+        self.stats["stalled_intervals"] += 1
+        self.stats["lie_steps"] += self.n_lie
+        w = self.stats["stall_windows"]
+        if w and abs(w[-1][1] - tk) < 1e-9:
+            w[-1][1] = round(tk + OUTPUT_DT, 9)
+        else:
+            w.append([round(tk, 9), round(tk + OUTPUT_DT, 9)])
+        return z[:-1]
+
+
+def _lie_block(x, t, ode, h, n):
+    """n linearly implicit Euler steps of size h on z = [x; t] (dense solve)."""
+    nx = x.numel()
+    fJ = ca.Function("fJ", [x, t], [ode, ca.jacobian(ode, x)])
+    z = ca.MX.sym("z", nx + 1)
+    f, J = fJ(z[:nx], z[nx])
+    dx = ca.solve(ca.MX.eye(nx) - h * J, h * f)
+    step = ca.Function("lie_step", [z], [ca.vertcat(z[:nx] + dx, z[nx] + h)])
+    return step.mapaccum("lie_block", n)
+
+
+def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=SLIDE_H):
     x, t, ode, x0, labels, sigf, names = _ct_setup(M, compensated)
-    t_off = ca.SX.sym("t_off")  # one integrator for every chunk: time enters as t_off + t
-    ode_s = ca.substitute(ode, t, t + t_off)
     n_chunk = max(1, int(round(chunk / OUTPUT_DT)))
-    grid = OUTPUT_DT * np.arange(1, n_chunk + 1)
-    opts = dict(reltol=rtol, abstol=atol, max_num_steps=MAX_STEPS_PER_CHUNK)
-    I = ca.integrator("ct", "cvodes", dict(x=x, t=t, p=t_off, ode=ode_s), 0.0, grid, opts)
+    # baseline: its stalls are projection chatter of theta_p_hat on a bound, where the
+    # LIE fallback overshoots the box (measured 3.8e-5 vs 1e-5) and changes the RMS
+    # error 2x: CVODES gets a budget that resolves them (LIE only as a last resort)
+    S = _CtStepper(x, t, ode, rtol, atol, n_chunk, slide_h,
+                   STALL_STEPS if compensated else BASELINE_STALL_STEPS)
     amp = M.cfg["reference"]["amplitude"]
     n_total = int(round(duration / OUTPUT_DT))
     T, Xs = [0.0], [x0]
-    stats = dict(nsteps=0, nfevals=0, njacevals=0, netfails=0, nncfails=0, chunks=0)
     res = dict(diverged=False, t_diverged=None, solver_failed=False, solver_message="")
     xk, k = x0.copy(), 0
     w0 = time.perf_counter()
     while k < n_total:
         m = min(n_chunk, n_total - k)
         tk = k * OUTPUT_DT
-        try:
-            Xc = np.array(I(x0=xk, p=tk)["xf"]).T[:m]
-        except RuntimeError as e:  # CVODES gave up (step budget or error test)
-            res.update(solver_failed=True, solver_message=f"t>={tk:.6g}: {str(e).splitlines()[-1]}")
-            break
-        st = I.stats()
-        for a, b in (("nsteps", "nsteps"), ("nfevals", "nfevals"), ("njacevals", "n_call_jacF"),
-                     ("netfails", "netfails"), ("nncfails", "nncfails")):
-            stats[a] += int(st.get(b, 0))
-        stats["chunks"] += 1
-        tc = tk + grid[:m]
+        Xc = S.run_chunk(xk, tk, m)
+        m = Xc.shape[0]
+        tc = tk + S.grid[:m]
         bad = _diverged_index(Xc, amp)
         if bad is not None:
             T += list(tc[:bad]); Xs += list(Xc[:bad])
@@ -188,12 +294,28 @@ def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk):
         T += list(tc); Xs += list(Xc)
         xk, k = Xc[-1], k + m
         _progress(f"simulate[{'compensated' if compensated else 'baseline'}] t={k * OUTPUT_DT:.3f}/"
-                  f"{duration:g} s  steps={stats['nsteps']}  wall={time.perf_counter() - w0:.1f} s", progress)
+                  f"{duration:g} s  cvodes steps={S.stats['nsteps']}  stalled 1-ms intervals="
+                  f"{S.stats['stalled_intervals']}  wall={time.perf_counter() - w0:.1f} s", progress)
     wall = time.perf_counter() - w0
     T, X = np.array(T), np.array(Xs)
     sig, ref = _eval_signals(sigf, names, T, X)
+    stats = S.stats
+    stats["stall_time_s"] = stats["stalled_intervals"] * OUTPUT_DT
+    if compensated:
+        sig["v_dot_nn"] = _v_dot_nn(M, X, sig, labels)
+        stats["v_dot_nn_sign_changes"] = int(np.count_nonzero(np.diff(np.signbit(sig["v_dot_nn"]))))
     return Result("continuous", compensated, T, X, labels, sig, ref, wall_time=wall, stats=stats,
                   bounds=_adaptive_bounds(M, labels), cfg=M.cfg, **res)
+
+
+def _v_dot_nn(M, X, sig, labels):
+    """v'_nn (the jump unit's switching variable) at the outputs: the compensator block
+    with F_2_hat = 0 (compensator.v_dot_before_network), evaluated, not restated."""
+    C = M.layouts["p_ctrl"].unpack(M.p_ctrl)
+    comp = M.functions["compensator"].map(X.shape[0])
+    vd, _ = comp(X[:, labels.index("mu_hat")][None, :], float(C["k_b"]), sig["tau_pd"][None, :],
+                 X[:, labels.index("tau_hat")][None, :], sig["tau_pd_dot"][None, :], 0.0, sig["r_p"][None, :])
+    return np.array(vd).ravel()
 
 
 # ----------------------------------------------------------------------------- sampled
@@ -314,12 +436,13 @@ def _sampled_signals(M, T, X, nxp):
 # ----------------------------------------------------------------------------- public API
 def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, progress=sys.stderr,
              rtol=None, atol=None, chunk=1.0, model=None, measurement=None, decimate=None,
-             block=200, compile_c=True):
+             block=200, compile_c=True, slide_h=SLIDE_H):
     """Simulate the closed loop; returns a :class:`Result` (metrics: :func:`metrics`).
 
     loop="continuous": CVODES on closed_loop_ct / baseline_ct (compensated=False),
     tolerances simulation.rtol/atol unless given. loop="sampled": the firmware step
-    (compensated only; *measurement* applies here). *progress*: stream for
+    (compensated only); *measurement* (default: the config's [measurement] table)
+    applies here only. *progress*: stream for
     progress lines (None = quiet).
     """
     cfg = cfg if cfg is not None else piezoctl.load_config()
@@ -330,10 +453,11 @@ def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, pr
             raise ValueError("measurement model: sampled loop only (noise has no ODE meaning)")
         return _simulate_ct(M, duration, compensated,
                             cfg["simulation"]["rtol"] if rtol is None else rtol,
-                            cfg["simulation"]["atol"] if atol is None else atol, progress, chunk)
+                            cfg["simulation"]["atol"] if atol is None else atol, progress, chunk, slide_h)
     if loop == "sampled":
         if not compensated:
             raise ValueError("sampled loop: the firmware step is the compensated controller only")
+        measurement = Measurement.from_config(cfg) if measurement is None else measurement
         return _simulate_sampled(M, duration, progress, decimate, block, measurement, compile_c)
     raise ValueError(f"loop: must be 'continuous' or 'sampled', got {loop!r}")
 
@@ -383,6 +507,12 @@ def metrics(res):
              t_end=_finite(res.t[-1]), wall_time_s=_finite(res.wall_time), solver_stats=res.stats)
     m["periods"] = [dict(t0=a, t1=b, rms_e=_finite(r), max_abs_e=_finite(x)) for a, b, r, x in period_errors(res)]
     m["max_abs_v"] = _finite(np.max(np.abs(_v(res))))
+    if "v_dot_nn" in res.signals:
+        m["sliding"] = dict(
+            note="Filippov chatter on v'_nn = 0 (k = 0 jump unit): 1-ms intervals CVODES could not "
+                 "finish in its step budget were integrated by linearly implicit Euler",
+            stall_time_s=res.stats.get("stall_time_s"), stall_windows=res.stats.get("stall_windows"),
+            v_dot_nn_sign_changes_on_output_grid=res.stats.get("v_dot_nn_sign_changes"))
     m["max_abs_tau_pr"] = _finite(np.max(np.abs(res.col("tau_pr"))))
     e2 = _e2(res)
     if e2 is not None and res.compensated:
@@ -391,7 +521,9 @@ def metrics(res):
         m["tau_hat_over_tau_gain"] = tau_hat_gain(res)
     adapt = {}
     for name in res.labels:
-        if name.startswith(("theta_p_hat", "W_hat", "mu_hat", "K_a_hat")):
+        # the firmware's accumulator residuals / increments (_res, _inc) are not parameters
+        if name.startswith(("theta_p_hat", "W_hat", "mu_hat", "K_a_hat")) and "_res" not in name \
+                and "_inc" not in name:
             x = res.col(name)
             d = dict(final=_finite(x[-1]), min=_finite(np.min(x)), max=_finite(np.max(x)))
             if name in res.bounds:

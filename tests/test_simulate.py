@@ -91,3 +91,38 @@ def test_measurement_model_changes_the_sensor_only(cfg, model):
                      measurement=mm)
     assert np.all(np.isfinite(b.x))
     assert np.max(np.abs(a.x - b.x)) > 0
+
+
+@pytest.fixture(scope="module")
+def paper_20s(cfg, model):
+    """The paper scenario, both continuous runs (~20 s wall together on 2 cores)."""
+    comp = sim.simulate(cfg, model=model, progress=None)
+    base = sim.simulate(cfg, model=model, progress=None, compensated=False)
+    return comp, base
+
+
+def test_compensated_20s_completes_finite(paper_20s):
+    """Through the Filippov stalls (LIE fallback): no divergence, no give-up, all finite."""
+    comp, _ = paper_20s
+    assert not comp.diverged and not comp.solver_failed
+    assert comp.t[-1] == pytest.approx(20.0)
+    assert np.all(np.isfinite(comp.x))
+    assert comp.stats["stalled_intervals"] > 0  # the sliding is real: report, not hide
+
+
+@pytest.mark.xfail(strict=True, reason="measured: the linearly implicit Euler fallback steps over the "
+                   "discontinuous projection; theta_p_hat[0] reaches 1.0011e-5 > 1e-5 (a step of SLIDE_H "
+                   "times the unprojected rate); docs/reproduction.md")
+def test_compensated_20s_within_projection(paper_20s):
+    comp, _ = paper_20s
+    for name, (lo, hi) in comp.bounds.items():
+        x = comp.col(name)
+        assert np.all(x >= lo - 1e-10) and np.all(x <= hi + 1e-10), name
+
+
+def test_compensator_does_not_beat_baseline_period2(paper_20s):
+    """Paper claim (Figs. 1-2: the compensator improves tracking) FAILS in this reading:
+    pinned relation RMS(comp)/RMS(base) > 1 over the period 10-20 s (docs/reproduction.md)."""
+    comp, base = paper_20s
+    ratio = sim.rms_ratio(comp, base)
+    assert len(ratio) == 1 and ratio[0] > 1.0
