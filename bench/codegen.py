@@ -187,7 +187,7 @@ def main(argv=None):
             ir = {"gen": callgrind_per_step(exe, f"piezo_ctrl_step_{sfx}", "gen", tmp) if have_vg else float("nan"),
                   "ref": callgrind_per_step(exe, f"ref_step_{sfx}", "ref", tmp) if have_vg else float("nan")}
             print(f"{prec:6s}: instructions/step (callgrind) generated {ir['gen']:7.0f}, hand-written "
-                  f"{ir['ref']:7.0f}, ratio {ir['gen'] / ir['ref']:.2f}x (goal <= 1.00x); "
+                  f"{ir['ref']:7.0f}, ratio {ir['gen'] / ir['ref']:.3f}x (goal <= 1.00x); "
                   f"ns/step (host -O2) generated {ns['gen']:6.1f}, hand-written {ns['ref']:6.1f}, "
                   f"ratio {ns['gen'] / ns['ref']:.2f}x")
         if not have_vg:

@@ -191,15 +191,36 @@ def _live(nodes, outs):
     return live
 
 
+def _last_uses(nodes, live):
+    """node -> index of the last node that reads it."""
+    last = {}
+    for k in sorted(live):
+        for a in nodes[k][1]:
+            last[a] = k
+    return last
+
+
+def _decl(kind: str, prefix: str, n: int) -> list[str]:
+    names = [f"{prefix}{i}" for i in range(n)]
+    return [f"  {kind} " + ", ".join(names[i:i + 12]) + ";" for i in range(0, n, 12)]
+
+
 def tape_c_body(f: ca.Function) -> str:
-    """C statements evaluating f's tape (arg/res as in CasADi's calling convention)."""
+    """C statements evaluating f's tape (arg/res as in CasADi's calling convention).
+
+    Locals are reused once their value is dead (linear scan, one pool for reals, one
+    for ints), as CasADi does: a thousand single-use names cost the compiler nothing
+    but make cppcheck's value-flow analysis about 8x slower.
+    """
     nodes, outs = _tape_nodes(f)
     _fuse_selects(nodes)
     live = _live(nodes, outs)
+    last = _last_uses(nodes, live)
     is_bool = [op in _BOOL_OPS for op, _, _ in nodes]
+    names, free, size = {}, {True: [], False: []}, {True: 0, False: 0}
 
     def name(k):
-        return f"{'b' if is_bool[k] else 'r'}{k}"
+        return names[k]
 
     def truth(k):  # a C int expression that is the truth of node k (NaN is true, as in C)
         return name(k) if is_bool[k] else f"!({name(k)}>=0 && {name(k)}<=0)"
@@ -207,21 +228,29 @@ def tape_c_body(f: ca.Function) -> str:
     def real(k):
         if nodes[k][0] == ca.OP_INPUT:  # read at each use: a re-load is cheaper than a spill
             return "arg[{}][{}]".format(*nodes[k][2])
+        if nodes[k][0] == ca.OP_CONST:
+            return _const_lit(nodes[k][2])
         return f"({name(k)}?1.:0.)" if is_bool[k] else name(k)
+
+    def allocate(k):
+        b = is_bool[k]
+        if free[b]:
+            names[k] = free[b].pop()
+        else:
+            names[k] = f"{'b' if b else 'r'}{size[b]}"
+            size[b] += 1
 
     stores = {}
     for i, j, k in outs:  # each output is stored right after it is computed (short live ranges)
-        stores.setdefault(k, []).append(f"  res[{i}][{j}]={{}};".format(real(k)))
+        stores.setdefault(k, []).append((i, j))
     lines = []
     for k, (op, a, extra) in enumerate(nodes):
         if k not in live:
             continue
-        if op == ca.OP_INPUT:  # no local: read at each use (see real())
-            lines += stores.get(k, [])
+        if op in (ca.OP_INPUT, ca.OP_CONST):  # no local: inlined at each use (see real())
+            lines += [f"  res[{i}][{j}]={real(k)};" for i, j in stores.get(k, [])]
             continue
-        elif op == ca.OP_CONST:
-            e = _const_lit(extra)
-        elif op in _BIN:
+        if op in _BIN:
             e = f"({real(a[0])}{_BIN[op]}{real(a[1])})"
         elif op == ca.OP_NEG:
             e = f"(-{real(a[0])})"
@@ -237,7 +266,7 @@ def tape_c_body(f: ca.Function) -> str:
             eq = f"({real(a[0])}>={real(a[1])} && {real(a[0])}<={real(a[1])})"
             e = eq if op == ca.OP_EQ else f"(!{eq})"
         elif op == ca.OP_NOT:
-            e = f"(!{name(a[0])})" if is_bool[a[0]] else f"({name(a[0])}>=0 && {name(a[0])}<=0)"
+            e = f"(!{name(a[0])})" if is_bool[a[0]] else f"({real(a[0])}>=0 && {real(a[0])}<=0)"
         elif op in (ca.OP_AND, ca.OP_OR):
             e = f"({truth(a[0])}{_BOOL_OPS[op]}{truth(a[1])})"
         elif op == ca.OP_IF_ELSE_ZERO:
@@ -246,9 +275,15 @@ def tape_c_body(f: ca.Function) -> str:
             e = f"({truth(a[0])}?{real(a[1])}:{real(a[2])})"
         else:
             raise ValueError(f"tape emitter: unsupported CasADi operation {op}")
-        lines.append(f"  const {'int' if is_bool[k] else 'casadi_real'} {name(k)}={e};")
-        lines += stores.get(k, [])
-    return "\n".join(lines)
+        for x in dict.fromkeys(a):  # operands dead after this node free their local first
+            if last.get(x) == k and x in names:
+                free[is_bool[x]].append(names[x])
+        allocate(k)
+        lines.append(f"  {name(k)}={e};")
+        lines += [f"  res[{i}][{j}]={real(k)};" for i, j in stores.get(k, [])]
+        if k not in last:  # only stored: dead now
+            free[is_bool[k]].append(names[k])
+    return "\n".join(_decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True]) + lines)
 
 
 def emit_kernel(dump: str, f: ca.Function) -> str:

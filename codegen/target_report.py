@@ -9,7 +9,10 @@ instructions of ``piezo_ctrl_step_f32`` (callees included) is counted with the
 exec-trace method of ``target.count_instructions_qemu`` on vectors from the
 default closed loop, and converted to an upper-estimate cycle count by
 charging each traced instruction its Cortex-M4 TRM timing (``CYCLES``); the
-derived CPI is stated in the report.
+derived CPI is stated in the report, beside a pipelined (lower) estimate and
+the executed instruction mix it is weighted over. The controller object is
+measured at every level of ``OPT_LEVELS`` (-Os, the firmware default, and -O2):
+size against instructions.
 """
 from __future__ import annotations
 
@@ -60,6 +63,10 @@ class TargetReport:
     cpu_share: float
     max_rate_hz: float                 # from the worst traced call
     goals: dict = field(default_factory=dict)
+    mix: dict = field(default_factory=dict)        # instruction class -> count (worst call)
+    cycles_pipelined: list = field(default_factory=list)  # lower estimate per traced call
+    variants: dict = field(default_factory=dict)   # optimisation level -> size/cost summary
+    opt: str = "-Os"                   # optimisation level of the controller object
 
     @property
     def double_free(self) -> bool:
@@ -114,6 +121,44 @@ def _disassembly(elf: Path) -> dict[int, tuple[str, str, int]]:
     return table
 
 
+def _klass(mnemonic: str, operands: str) -> str:
+    """Instruction class of the mix table (load, store, multi, fp_mac, fp_div, int_div,
+    branch, fp (other VFP), alu)."""
+    m = mnemonic.split(".")[0].lower()
+    if m in ("push", "pop", "ldm", "ldmia", "stm", "stmia", "stmdb", "vpush", "vpop", "vldmia", "vstmia",
+             "vldm", "vstm"):
+        return "multi"
+    if m.startswith("ldr") or m.startswith("vldr"):
+        return "load"
+    if m.startswith("str") or m.startswith("vstr"):
+        return "store"
+    if m in ("vmla", "vmls", "vfma", "vfms", "vnmla", "vnmls", "vfnma", "vfnms"):
+        return "fp_mac"
+    if m in ("vdiv", "vsqrt"):
+        return "fp_div"
+    if m in ("sdiv", "udiv"):
+        return "int_div"
+    if m in ("b", "bl", "bx", "blx", "cbz", "cbnz") or m.startswith("b") and len(m) <= 4 \
+            and m not in ("bic", "bics", "bfi", "bfc"):
+        return "branch"
+    return "fp" if m.startswith("v") else "alu"
+
+
+#: Lower (pipelined) estimate, Cortex-M4 TRM 3.3.1: a load or store that follows a
+#: load or store pipelines its address phase (1 cycle); a taken branch refills with
+#: P = 1 (the best case of 1..3: target in the same fetch line, no unaligned 32-bit
+#: target). Everything else as the upper estimate.
+BRANCH_REFILL_MIN = 1
+
+
+def _cycles_pipelined(klass: str, upper: int, taken: bool, prev_klass: str) -> int:
+    if klass in ("load", "store") and prev_klass in ("load", "store"):
+        return upper - 1
+    if klass == "branch" and taken:
+        return 1 + BRANCH_REFILL_MIN
+    return upper
+
+
 def _cycles(mnemonic: str, operands: str, taken: bool) -> int:
     """Upper-estimate cycles of one executed instruction (see CYCLES)."""
     m = mnemonic.split(".")[0].lower()
@@ -157,14 +202,20 @@ def traced_cycles(elf: Path, stdin: bytes, func: str = STEP) -> list[int]:
     calls, cur, caller, prev = [], None, -1, None
     for pc, nxt in zip(pcs, pcs[1:] + [None]):
         if cur is None and pc == entry and prev is not None:
-            cur, caller = [], owner(prev)
+            cur, caller, prev_k = {"upper": 0, "pipelined": 0, "mix": {}}, owner(prev), ""
         if cur is not None:
             if owner(pc) == caller:
-                calls.append(sum(cur))
+                calls.append(cur)
                 cur = None
             else:
                 m, o, size = dis.get(pc, ("", "", 2))
-                cur.append(_cycles(m, o, nxt is not None and nxt != pc + size))
+                taken = nxt is not None and nxt != pc + size
+                k, up = _klass(m, o), _cycles(m, o, taken)
+                cur["upper"] += up
+                cur["pipelined"] += _cycles_pipelined(k, up, taken, prev_k)
+                key = k + (" taken" if k == "branch" and taken else "")
+                cur["mix"][key] = cur["mix"].get(key, 0) + 1
+                prev_k = k
         prev = pc
     return calls
 
@@ -173,31 +224,66 @@ def _rate(cycles_per_step: float) -> float:
     return CPU_SHARE * CLOCK_HZ / cycles_per_step
 
 
-def measure(cfg, work_dir: Path) -> TargetReport:
-    """Build in work_dir and measure (see module docstring)."""
+#: optimisation levels measured for the controller object; the firmware requirement
+#: (issue 5) is -Os, -O2 is reported beside it (size against instructions)
+OPT_LEVELS = ("-Os", "-O2")
+
+
+def _build(gen_c: Path, work: Path, opt: str) -> tuple[Path, Path]:
+    """Controller object at ``opt`` and a PIL firmware linking that object (the plant
+    and the harness always at the default -Os). M4F_FLAGS carry -Os; a later -O wins."""
+    extra = () if opt == "-Os" else (opt,)
+    obj = target.compile_object(gen_c / "piezo_ctrl_f32.c", work / "ctrl_obj", [gen_c], extra)
+    others = [target.compile_object(src, work / "obj", [gen_c]) for src in
+              (gen_c / "piezo_plant_f32.c", pil.PIL_MAIN)]
+    return obj, target.link_firmware([obj, *others], work / "pil.elf", [gen_c])
+
+
+def _measure_variant(gen_c: Path, work: Path, opt: str, stdin: bytes) -> dict:
+    obj, elf = _build(gen_c, work, opt)
+    external = target.undefined_symbols(obj)
+    libm = library_closure(elf, external)
+    sizes = target.section_sizes(obj)
+    counts = target.count_instructions_qemu(elf, STEP, stdin)
+    traced = traced_cycles(elf, stdin)
+    if len(traced) != len(counts):  # no usable trace: the stated fallback CPI
+        traced = [{"upper": c * ASSUMED_CPI, "pipelined": c * ASSUMED_CPI, "mix": {}} for c in counts]
+    worst = int(np.argmax(counts))
+    return dict(obj=obj, elf=elf, external=external, libm=libm, sizes=sizes, counts=counts,
+                cycles=[t["upper"] for t in traced], pipelined=[t["pipelined"] for t in traced],
+                mix=traced[worst]["mix"],
+                flash=sizes[".text"] + sizes[".rodata"] + sizes[".data"] + sum(libm.values()),
+                stack=target.stack_usage_report([obj.with_suffix(".su")], root=STEP, elf=elf))
+
+
+def _summary(v: dict) -> dict:
+    up, lo, n = max(v["cycles"]), max(v["pipelined"]), max(v["counts"])
+    return {"controller_text": v["sizes"][".text"], "libm_bytes": sum(v["libm"].values()),
+            "flash_bytes": v["flash"], "stack_bytes": v["stack"].total, "instructions_max": n,
+            "cycles_upper_max": up, "cycles_pipelined_max": lo, "cpi_upper": up / n, "cpi_pipelined": lo / n,
+            "rate_upper_hz": _rate(up), "rate_pipelined_hz": _rate(lo), "rate_cpi1_hz": _rate(n)}
+
+
+def measure(cfg, work_dir: Path, opt: str = "-Os") -> TargetReport:
+    """Build in work_dir and measure (see module docstring); ``opt`` is the level of the
+    main report, every level of OPT_LEVELS is summarised in ``variants``."""
     work_dir = Path(work_dir)
     gen_c = pil.render_c(cfg, work_dir / "gen")
-    obj = target.compile_object(gen_c / "piezo_ctrl_f32.c", work_dir / "ctrl_obj", [gen_c])
-    elf = pil.build_pil_firmware(gen_c, work_dir / "build")
-    external = target.undefined_symbols(obj)
-    dbl_obj, dbl_elf = double_symbols(obj, elf)
-    libm = library_closure(elf, external)
-    obj_sizes = target.section_sizes(obj)
-    stack = target.stack_usage_report([obj.with_suffix(".su")], root=STEP, elf=elf)
     S = pil.setup(cfg)
     stdin = pil.replay_input(S, count_vectors(S))
-    counts = target.count_instructions_qemu(elf, STEP, stdin)
-    cycles = traced_cycles(elf, stdin)
-    if len(cycles) != len(counts):
-        cycles = [c * ASSUMED_CPI for c in counts]  # stated in the report as the fallback
-    flash = obj_sizes[".text"] + obj_sizes[".rodata"] + obj_sizes[".data"] + sum(libm.values())
+    meas = {o: _measure_variant(gen_c, work_dir / f"build{o}", o, stdin)
+            for o in dict.fromkeys((opt, *OPT_LEVELS))}
+    v = meas[opt]
+    dbl_obj, dbl_elf = double_symbols(v["obj"], v["elf"])
+    counts, cycles = v["counts"], v["cycles"]
     rep = TargetReport(
-        controller_object=obj_sizes, firmware=target.section_sizes(elf), libm=libm, flash_bytes=flash,
-        stack_bytes=stack.total, stack_path=stack.path, stack_unknown=stack.unknown,
-        external_symbols=external,
+        controller_object=v["sizes"], firmware=target.section_sizes(v["elf"]), libm=v["libm"],
+        flash_bytes=v["flash"], stack_bytes=v["stack"].total, stack_path=v["stack"].path,
+        stack_unknown=v["stack"].unknown, external_symbols=v["external"],
         double_symbols_object=dbl_obj, double_symbols_firmware=dbl_elf,
         instructions=counts, cycles=cycles, cpi=max(cycles) / max(counts), clock_hz=CLOCK_HZ,
-        cpu_share=CPU_SHARE, max_rate_hz=_rate(max(cycles)))
+        cpu_share=CPU_SHARE, max_rate_hz=_rate(max(cycles)), mix=v["mix"], cycles_pipelined=v["pipelined"],
+        variants={o: _summary(m) for o, m in meas.items()}, opt=opt)
     rep.goals = {
         "flash <= 8 KB (controller + libm)": rep.flash_bytes <= GOALS["flash_bytes"],
         "stack of one step <= 512 B": rep.stack_bytes <= GOALS["stack_bytes"],
@@ -212,6 +298,42 @@ def measure(cfg, work_dir: Path) -> TargetReport:
 
 def _sizes_row(name: str, s: dict) -> str:
     return f"| {name} | {s['.text']} | {s['.rodata']} | {s['.data']} | {s['.bss']} |"
+
+
+def _cpi_lines(rep: TargetReport) -> list[str]:
+    """Instruction mix of the worst traced call and the two CPI estimates it gives."""
+    if not rep.mix:
+        return [f"No instruction mix traced: fallback CPI {ASSUMED_CPI} (stated, not derived)."]
+    n = sum(rep.mix.values())
+    lo = max(rep.cycles_pipelined)
+    rows = [f"| {k} | {c} | {c / n:.1%} |" for k, c in sorted(rep.mix.items(), key=lambda kv: -kv[1])]
+    return [
+        f"Executed instruction mix of the worst traced call ({n} instructions):",
+        "",
+        "| class | count | share |",
+        "|---|---|---|",
+        *rows,
+        "",
+        f"CPI, Cortex-M4F at zero-wait-state flash (TRM r0p1 3.3.1, FPU 7.2): single-precision ALU/FPU "
+        f"ops 1 cycle, VMLA 3, VDIV/VSQRT 14, LDR/VLDR 2 (1 when pipelined behind another load/store), "
+        f"LDM/STM/PUSH/POP 1+N, taken branch 1+P with P = 1..3. Weighted over the mix: upper estimate "
+        f"(no load pipelining, P = {BRANCH_REFILL}) CPI **{rep.cpi:.2f}**; pipelined estimate (P = "
+        f"{BRANCH_REFILL_MIN}) CPI **{lo / max(rep.instructions):.2f}**, i.e. "
+        f"{rep.cpu_share * rep.clock_hz / lo / 1e3:.1f} kHz. The real core lies between the two.",
+    ]
+
+
+def _variant_lines(rep: TargetReport) -> list[str]:
+    """-Os against -O2 for the controller object (size against instructions)."""
+    lines = ["Controller object optimisation level (firmware default -Os; plant and harness always -Os):", "",
+             "| level | .text | + libm = flash | stack | instructions/step | cycles (pipelined..upper) | "
+             "CPI | kHz at 168 MHz / 50 % (upper..pipelined) |", "|---|---|---|---|---|---|---|---|"]
+    for o, v in rep.variants.items():
+        lines.append(f"| {o} | {v['controller_text']} | {v['flash_bytes']} | {v['stack_bytes']} | "
+                     f"{v['instructions_max']} | {v['cycles_pipelined_max']:.0f}..{v['cycles_upper_max']:.0f} | "
+                     f"{v['cpi_pipelined']:.2f}..{v['cpi_upper']:.2f} | "
+                     f"{v['rate_upper_hz'] / 1e3:.1f}..{v['rate_pipelined_hz'] / 1e3:.1f} |")
+    return lines
 
 
 def render_markdown(rep: TargetReport) -> str:
@@ -263,6 +385,10 @@ def render_markdown(rep: TargetReport) -> str:
         f"{rep.cpu_share:.2f} x {rep.clock_hz:.3g} / {max(rep.cycles):.0f} = "
         f"**{rep.max_rate_hz / 1e3:.1f} kHz** (at CPI 1.0: "
         f"{rep.cpu_share * rep.clock_hz / max(ins) / 1e3:.1f} kHz).",
+        "",
+        *_cpi_lines(rep),
+        "",
+        *_variant_lines(rep),
         "",
         "## Goals",
         "",

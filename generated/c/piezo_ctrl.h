@@ -57,16 +57,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:146; piezo_ctrl_f64.c:146
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:126; piezo_ctrl_f64.c:126
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:555; piezo_ctrl_f64.c:555
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:536; piezo_ctrl_f64.c:536
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:573; piezo_ctrl_f64.c:573
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:692-1052; piezo_ctrl_f64.c:692-1052
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1090; piezo_ctrl_f64.c:1090
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1127; piezo_ctrl_f64.c:1127
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:607-673; piezo_ctrl_f64.c:607-673
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:418; piezo_ctrl_f64.c:418
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:399; piezo_ctrl_f64.c:399
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:434; piezo_ctrl_f64.c:434
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:544-904; piezo_ctrl_f64.c:544-904
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:939; piezo_ctrl_f64.c:939
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:973; piezo_ctrl_f64.c:973
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:465-527; piezo_ctrl_f64.c:465-527
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H
