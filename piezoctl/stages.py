@@ -190,7 +190,12 @@ def stage_stability(ctx):
               f"{ct['spectral_abscissa']:.4g}"),
              ("continuous: fastest pole (rad/s)", f"{ct['fastest_pole']:.4g}"),
              ("continuous: minimum damping", f"{ct['min_damping']:.3g}")]
-    _section(ctx, "stability", rows=rows, text=linear.DISCLAIMER)
+    figs = {}
+    poles = np.asarray(ct.get("nominal_poles_t0", []), dtype=complex)
+    if poles.size:
+        figs["Pole map: continuous loop, nominal parameters, first operating point"] = \
+            _pole_map(poles, Path(ctx.out) / "pole_map_ct.png")
+    _section(ctx, "stability", rows=rows, text=linear.DISCLAIMER, figures=figs)
     _claim(ctx, "The controller is a practical design (the paper gives no sample rate)",
            f"the configured gains are stable in sampled data only for Ts <= {sd['max_stable_Ts']:.3g} s"
            if sd["max_stable_Ts"] else "no stable Ts in [1e-8, 1e-2] s",
@@ -198,6 +203,29 @@ def stage_stability(ctx):
     mts = sd["max_stable_Ts"]
     return bool(sd["configured_stable"]), (f"rho {sd['configured_rho']:.9g} at Ts {Ts:.3g} s; largest stable Ts "
                                            + (f"{mts:.3g} s" if mts else "none in [1e-8, 1e-2] s"))
+
+
+def _pole_map(poles, path):
+    """Poles on symmetric-log axes (they span ~1e-1 to ~1e8 rad/s)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from piezoctl.jsonio import write_bytes_atomic
+    import io
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    ax.scatter(poles.real, poles.imag, marker="x", color="C3")
+    ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_yscale("symlog", linthresh=1.0)
+    ax.axvline(0, color="k", lw=0.8)
+    ax.set_xlabel("Re (1/s)")
+    ax.set_ylabel("Im (rad/s)")
+    ax.set_title("continuous-time loop poles (frozen parameters)")
+    ax.grid(True, which="both", alpha=0.3)
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    plt.close(fig)
+    write_bytes_atomic(path, buf.getvalue())
+    return str(path)
 
 
 # ---------------------------------------------------------------- 8. simulate
