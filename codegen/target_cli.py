@@ -140,7 +140,7 @@ def cmd_report(args) -> int:
     from . import target_report
 
     out = _out_dir(args.out)
-    cfg = load_config(getattr(args, "config", None))  # the CLI has no --config for report yet: default
+    cfg = load_config(getattr(args, "config", None))  # ConfigError -> exit 2 before anything is written
     if _toolchain_missing():
         return EXIT_FAIL
     with tempfile.TemporaryDirectory(prefix="piezoctl-report-") as tmp:
