@@ -110,20 +110,12 @@ def stage_sil(ctx, n_vectors=300, n_steps=2000):
 
 
 # ---------------------------------------------------------------- 5. PIL
-def _toolchain_missing():
-    from piezoctl.codegen import target
-
-    st = target.toolchain_status()
-    return [k for k, ok in st.items() if not ok]
-
-
 def stage_pil(ctx, n_vectors=1000):
     from piezoctl.codegen import pil, target
 
-    missing = _toolchain_missing()
+    missing = target.missing_tools_message()
     if missing:
-        msg = (f"SKIPPED: missing {', '.join(missing)}; install the Debian packages gcc-arm-none-eabi "
-               f"libnewlib-arm-none-eabi qemu-system-arm")
+        msg = f"SKIPPED: {missing}"
         print(f"piezoctl run: PIL {msg}", flush=True)
         if os.environ.get("CI") == "true":
             return False, msg

@@ -75,19 +75,28 @@ def _condition(name, expression, lhs, rhs, kind="lyapunov"):
                 margin=(1.0 - rhs / lhs) if lhs > 0 else -math.inf, holds=bool(value > 0))
 
 
-def lyapunov_conditions(cfg):
-    """C1-C4 at the worst corner of the box (see module docstring)."""
-    g, box = cfg["gains"], uncertainty_box(cfg)
+def condition_sides(cfg, g):
+    """[(name, expression, lhs, rhs)] of C1-C4 at the worst corner of the box.
+
+    *g* maps gain names to numbers or to CasADi expressions (verify.tune uses the
+    same sides as ipopt constraints), so the conditions are written once.
+    """
+    box = uncertainty_box(cfg)
     bkc_min, mu_min, Ka_min = box["b_over_kc"][0], box["mu_hat"][0], box["K_a_hat"][0]
     eps = g["young_weight"]
     return [
-        _condition("C1", "b/(kc) + k_pd - eps/2 > 0  [b/(kc) = bounds.theta_p_min[1], eps = gains.young_weight]",
-                   bkc_min + g["k_pd"], eps / 2),
-        _condition("C2", "K_pr - 3/2 - 1/(2 eps) > 0", g["K_pr"], 1.5 + 1 / (2 * eps)),
-        _condition("C3", "k_b*mu_min*K_a_hat_min - K_pr^2/2 - 1 > 0  [mu_min = a_min/a_max]",
-                   g["k_b"] * mu_min * Ka_min, g["K_pr"] ** 2 / 2 + 1),
-        _condition("C4", "L1 - (3/2)*L2^2 > 0", g["L1"], 1.5 * g["L2"] ** 2),
+        ("C1", "b/(kc) + k_pd - eps/2 > 0  [b/(kc) = bounds.theta_p_min[1], eps = gains.young_weight]",
+         bkc_min + g["k_pd"], eps / 2),
+        ("C2", "K_pr - 3/2 - 1/(2 eps) > 0", g["K_pr"], 1.5 + 1 / (2 * eps)),
+        ("C3", "k_b*mu_min*K_a_hat_min - K_pr^2/2 - 1 > 0  [mu_min = a_min/a_max]",
+         g["k_b"] * mu_min * Ka_min, g["K_pr"] ** 2 / 2 + 1),
+        ("C4", "L1 - (3/2)*L2^2 > 0", g["L1"], 1.5 * g["L2"] ** 2),
     ]
+
+
+def lyapunov_conditions(cfg):
+    """C1-C4 at the worst corner of the box (see module docstring)."""
+    return [_condition(*sides) for sides in condition_sides(cfg, cfg["gains"])]
 
 
 def _inside(name, expression, x, lo, hi):
@@ -146,11 +155,6 @@ def check_gains(cfg, model=None):
     rows = conds + plant_assumptions(cfg, model)
     return dict(feasible=all(r["holds"] for r in rows), conditions=rows,
                 bounds=ultimate_bounds(cfg, conds), box=uncertainty_box(cfg))
-
-
-def k_pd_min(cfg):
-    """Smallest k_pd satisfying C1 over the box at the configured eps."""
-    return cfg["gains"]["young_weight"] / 2 - uncertainty_box(cfg)["b_over_kc"][0]
 
 
 def box_vertices(cfg):

@@ -1,14 +1,16 @@
-"""`piezoctl tune`: gains satisfying every Lyapunov condition with a margin (CasADi nlpsol).
+"""`piezoctl tune`: gains satisfying every Lyapunov condition with a margin.
 
-Decision variables: log k_pd, log k_b, log K_pr, log L1, log L2 (logs keep them
-positive and the problem well scaled). Constraints: the relative margin
-1 - rhs/lhs of C1-C4 (verify.gains, same worst case over the box) >= MARGIN.
-Objective: stay close to the configured gains in log distance; with a sample
-rate, k_pd is pushed to its smallest admissible value (C1 + margin), because
-the fastest loop mode grows like k_pd*k*c/m (docs/verification.md). The
-sampled-data condition itself (spectral radius < 1, not smooth in the gains) is
-then *checked* on the result with verify.sampled; if it fails, the conflicting
-constraints are named and the exit code is 1.
+Without a sample rate: CasADi nlpsol (ipopt) over log k_pd, log k_b, log K_pr,
+log L1, log L2, nearest to the configured gains in log distance, subject to the
+relative margin 1 - rhs/lhs of C1-C4 >= MARGIN (verify.gains.condition_sides,
+the same worst case over the box).
+
+With a sample rate: the fastest loop mode grows like k_pd*(kc/m)*a, so the
+search lowers k_pd (search_k_pd) and takes the smallest gains meeting C1-C4 at
+that k_pd in closed form (gains_for_k_pd: eps from C1, K_pr from C2, k_b from
+C3), until the frozen-parameter sampled loop is stable at the rate (spectral
+radius < 1 is not smooth in the gains, so it is searched, not optimized). If no
+k_pd works, the conflicting constraints are named and the exit code is 1.
 """
 from __future__ import annotations
 
@@ -23,34 +25,17 @@ from . import gains
 
 MARGIN = 0.1
 NAMES = ("k_pd", "k_b", "K_pr", "L1", "L2")
-K_PD_WEIGHT = 1.0
 
 
-def _conditions_sym(cfg, g):
-    """Symbolic (lhs, rhs) of C1-C4 with the gains g (dict of SX) and the box of cfg."""
-    box = gains.uncertainty_box(cfg)
-    return [(box["b_over_kc"][0] + g["k_pd"], 0.5), (g["K_pr"], 2.0),
-            (g["k_b"] * box["mu_hat"][0] * box["K_a_hat"][0], g["K_pr"] ** 2 / 2 + 1),
-            (g["L1"], 1.5 * g["L2"] ** 2)]
-
-
-def solve_gains(cfg, fast=False, margin=MARGIN):
-    """(gains dict, success) from ipopt; conditions are re-checked numerically after."""
+def solve_gains(cfg, margin=MARGIN):
+    """(gains dict, success) from ipopt: the gains of NAMES nearest (in log distance)
+    to the configured ones meeting C1-C4 with *margin*; eps stays as configured.
+    The conditions are re-checked numerically after."""
     x = ca.SX.sym("logg", len(NAMES))
-    g = {n: ca.exp(x[i]) for i, n in enumerate(NAMES)}
+    g = dict(cfg["gains"], **{n: ca.exp(x[i]) for i, n in enumerate(NAMES)})
     g0 = np.log([max(cfg["gains"][n], 1e-6) for n in NAMES])
-    w = np.ones(len(NAMES))
-    if fast:
-        w[0] = 0.0   # k_pd is not held near its configured value...
-    obj = ca.sumsqr(ca.sqrt(w) * (x - g0))
-    if fast:
-        # ...but pulled toward a tenth of the C1 bound (quadratic: a linear pull
-        # sends ipopt's Newton step to log k_pd -> -inf, where C1's gradient vanishes);
-        # the C1 margin constraint stops it at its bound.
-        target = np.log(0.1 * max(gains.k_pd_min(cfg), 1e-12))
-        obj += K_PD_WEIGHT * (x[0] - target) ** 2
-    cons = ca.vertcat(*[1 - rhs / lhs for lhs, rhs in _conditions_sym(cfg, g)])
-    solver = ca.nlpsol("tune", "ipopt", dict(x=x, f=obj, g=cons),
+    cons = ca.vertcat(*[1 - rhs / lhs for _, _, lhs, rhs in gains.condition_sides(cfg, g)])
+    solver = ca.nlpsol("tune", "ipopt", dict(x=x, f=ca.sumsqr(x - g0), g=cons),
                        {"ipopt.print_level": 0, "print_time": False, "ipopt.sb": "yes"})
     # aim 0.1 % above the margin: ipopt meets constraints only to its tolerance
     sol = solver(x0=g0, lbg=margin * (1 + 1e-3), ubg=1.0)
@@ -139,7 +124,7 @@ def tune(cfg, sample_rate=None, margin=MARGIN):
     """
     if sample_rate is None:
         out = copy_config(cfg)
-        new, ok = solve_gains(cfg, fast=False, margin=margin)
+        new, ok = solve_gains(cfg, margin=margin)
         out["gains"].update(new)
         report = dict(gains=new, margin=margin, solver_success=ok)
     else:
