@@ -326,14 +326,12 @@ def _sampled_step(M, meas_model):
     """
     F, Ts = M.functions, M.cfg["target"]["sample_period"]
     nxp, nxc = M.layouts["x_plant"].size, M.layouts["x_ctrl"].size
-    vi = M.layouts["x_ctrl"].index("v").start
     z, w = ca.SX.sym("z", 2 + nxp + nxc), ca.SX.sym("w", 2)
     k, xp, xc, y_prev = z[0], z[1:1 + nxp], z[1 + nxp:1 + nxp + nxc], z[1 + nxp + nxc]
     r = M.cfg["reference"]
     ref = F["reference"](k * Ts, r["amplitude"], r["frequency_hz"])
     meas, y_m = _measure(xp, w, y_prev, Ts, meas_model, k)
-    xcn, v, _, _ = F["controller_step"](xc, meas, ref[0:3], M.p_ctrl)
-    xpn = F["plant_step"](xp, xc[vi], v, Ts, M.p_plant)
+    xpn, xcn = F["sampled_step"](xp, xc, meas, ref[0:3], M.p_ctrl, M.p_plant)[:2]
     return ca.Function("sampled_step", [z, w], [ca.vertcat(k + 1, xpn, xcn, y_m)])
 
 

@@ -74,18 +74,16 @@ def _sil_double_lockstep(M, gen_dir, n_steps):
     inst = new()
     xc0 = M.x0("x_ctrl")
     assert inst.init(lib.params(M.p_ctrl, xc0)) == 0
-    F, LX = M.functions, M.layouts["x_ctrl"]
+    F = M.functions
     Ts = float(M.layouts["p_ctrl"].unpack(M.p_ctrl)["Ts"])
-    iv = LX.index("v").start
     A, fr = M.cfg["reference"]["amplitude"], M.cfg["reference"]["frequency_hz"]
     xp, xc, dev = M.x0("x_plant"), xc0, 0.0
     for k in range(n_steps):
         ref = np.asarray(F["reference"](k * Ts, A, fr)).ravel()[:3]
         status, out = inst.step(xp[:2], ref)
-        xc_n, v, _, _ = (np.asarray(o).ravel() for o in F["controller_step"](xc, xp[:2], ref, M.p_ctrl))
-        dev = max(dev, float(np.max(np.abs(inst.state() - xc_n))), abs(float(out.v) - float(v[0])))
-        xp = np.asarray(F["plant_step"](xp, xc[iv], v[0], Ts, M.p_plant)).ravel()
-        xc = xc_n
+        xp, xc, v = (np.asarray(o).ravel() for o in F["sampled_step"](xp, xc, xp[:2], ref, M.p_ctrl,
+                                                                        M.p_plant)[:3])
+        dev = max(dev, float(np.max(np.abs(inst.state() - xc))), abs(float(out.v) - float(v[0])))
     return dev
 
 

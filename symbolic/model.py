@@ -201,6 +201,20 @@ def _effective_step(step, LXd, LXe, n_theta):
                        ["x", "meas", "ref", "p_ctrl"], ["x_next", "v", "tau_pd", "saturated"])
 
 
+def _sampled_step(F, LXP, LXd, LC):
+    """One sample of the sampled closed loop: the firmware step on the measurement
+    *meas* (= (y, y') of x_plant for an ideal sensor), then the plant + Duhem over Ts
+    (p_ctrl["Ts"]) under the ramp from the state's command v to the new one."""
+    xp, xc = ca.SX.sym("x_plant", LXP.size), ca.SX.sym("x_ctrl", LXd.size)
+    meas, ref = ca.SX.sym("meas", 2), ca.SX.sym("ref", 3)
+    pc, pp = ca.SX.sym("p_ctrl", LC.size), ca.SX.sym("p_plant", F["plant_step"].size1_in(4))
+    xc_n, v, tau_pd, sat = F["controller_step"](xc, meas, ref, pc)
+    xp_n = F["plant_step"](xp, xc[LXd.index("v").start], v, pc[LC.index("Ts").start], pp)
+    return ca.Function("sampled_step", [xp, xc, meas, ref, pc, pp], [xp_n, xc_n, v, tau_pd, sat],
+                       ["x_plant", "x_ctrl", "meas", "ref", "p_ctrl", "p_plant"],
+                       ["x_plant_next", "x_ctrl_next", "v", "tau_pd", "saturated"])
+
+
 def build_model(cfg):
     """All blocks and loops for a validated config (see piezoctl.config)."""
     net, sim = cfg["network"], cfg["simulation"]
@@ -257,6 +271,7 @@ def build_model(cfg):
     XPn = closed_loop.plant_step(P, XP2, v0, v1, Ts, int(sim["substeps"]))
     F["plant_step"] = ca.Function("piezo_plant_step", [xp2, v0, v1, Ts, pp], [_dict_vec(LXP, XPn)],
                                   ["x", "v0", "v1", "Ts", "p_plant"], ["x_next"])
+    F["sampled_step"] = _sampled_step(F, LXP, LXd, LC)
     t = ca.SX.sym("t")
     A, fr = ca.SX.sym("amplitude"), ca.SX.sym("frequency_hz")
     F["reference"] = ca.Function("reference", [t, A, fr], [reference(t, A, fr)],

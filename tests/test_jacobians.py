@@ -129,6 +129,8 @@ def nominal(name):
         out.update(x=x_ctrl(), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
     elif name == "controller_step_eff":
         out.update(x=x_ctrl("x_ctrl_eff"), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
+    elif name == "sampled_step":
+        out.update(x_plant=x_plant(), x_ctrl=x_ctrl(), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
     elif name == "plant_step":
         out.update(x=x_plant(), Ts=PC["Ts"])
     names = [f.name_in(i) for i in range(f.n_in())]
@@ -207,6 +209,8 @@ def random_point(name, data):
                 point[key] = _state(data, "x_ctrl_eff", X_CTRL_RANGE)
             else:
                 point[key] = _state(data, "x_plant", X_PLANT_RANGE)
+        elif key in ("x_plant", "x_ctrl") and name == "sampled_step":
+            point[key] = _state(data, key, X_PLANT_RANGE if key == "x_plant" else X_CTRL_RANGE)
         elif key == "theta_p_hat":  # inside its projection box
             lo, hi = np.asarray(PC["theta_p_min"]), np.asarray(PC["theta_p_max"])
             point[key] = lo + _vector(data, 3, 0, 1, key) * (hi - lo)
@@ -354,7 +358,21 @@ def _controller_step_points():
             pts.append((f"{field} on bound", name, _set(base, x=x_ctrl(**{field: b}))))
     pts += _saturation_points(base)
     pts += _effective_step_points()
+    pts += _sampled_step_points(pts)
     return pts
+
+
+def _sampled_step_points(ctrl_pts):
+    """sampled_step: every controller_step switching point, closed with the plant
+    state whose (y, y') is the measurement (so the plant ramp starts from the state's v)."""
+    base = nominal("sampled_step")
+    out = []
+    for label, name, p in ctrl_pts:
+        if name != "controller_step":
+            continue
+        out.append((label, "sampled_step", _set(base, x_ctrl=p["x"], meas=p["meas"], ref=p["ref"],
+                                                p_ctrl=p["p_ctrl"])))
+    return out
 
 
 def _effective_step_points():

@@ -380,8 +380,7 @@ class SampledSimulator:
         z = ca.SX.sym("z", LP.size + LX.size)
         ref, pc, pp = ca.SX.sym("ref", 3), ca.SX.sym("pc", M.p_ctrl.size), ca.SX.sym("pp", M.p_plant.size)
         xp, xc = z[:LP.size], z[LP.size:]
-        xc_n, v, tau_pd, _ = F["controller_step"](xc, xp[0:2], ref, pc)
-        xp_n = F["plant_step"](xp, xc[LX.index("v").start], v, self.Ts, pp)
+        xp_n, xc_n, _, tau_pd, _ = F["sampled_step"](xp, xc, xp[0:2], ref, pc, pp)
         step = ca.Function("firmware_loop_step", [z, ref, pc, pp], [ca.vertcat(xp_n, xc_n), tau_pd])
         self.acc = step.mapaccum("firmware_loop", self.n)
 
