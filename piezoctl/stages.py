@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from piezoctl.config import config_hash, dump_toml, load_config
+from piezoctl.config import config_hash, load_config
 
 #: stages a missing toolchain skips (loudly) instead of failing, outside CI
 SKIP = "skip"
@@ -45,7 +45,7 @@ def stage_generate(ctx):
         ctx.data["gen_dir"] = repo_gen
         _section(ctx, "generate", rows=[("directory", str(repo_gen.resolve())), ("stale files", len(stale))],
                  text="Default config: generated/ must be byte-identical to what the generator writes now.")
-        return (not stale), (f"generated/ current" if not stale else f"{len(stale)} stale: {', '.join(stale[:3])}")
+        return (not stale), ("generated/ current" if not stale else f"{len(stale)} stale: {', '.join(stale[:3])}")
     out = Path(ctx.out) / "generated"
     generate.write_tree(out, files)
     ctx.data["gen_dir"] = out
@@ -156,7 +156,6 @@ def stage_gain_conditions(ctx):
     failing = [c["name"] for c in rep["conditions"] if not c["holds"]]
     _section(ctx, "gain conditions", table=(("condition", "expression", "worst-case value", "margin", "result"), rows),
              text=gains.format_table(rep).split("\n\n", 1)[-1])
-    g = ctx.cfg["gains"]
     _claim(ctx, "Theorem 1: the gains satisfy the four conditions after (47)",
            "holds" if not failing else f"fails: {', '.join(failing)}",
            "reproduced" if not failing else "not for this config")
