@@ -253,5 +253,63 @@ def stage_simulate(ctx):
                f"{comp.get('rms_tau_pr'):.3g} (paper-notes point 3 predicts |tau_hat/tau| ~ 0.06 at 0.1 Hz)",
                "not reproduced" if abs(g) < 0.5 else "reproduced")
     diverged = comp.get("diverged") or base.get("diverged")
-    return (rc == 0), (f"RMS ratio {', '.join(f'{x:.3g}' for x in np.ravel(ratio) if x is not None)}"
-                       if ratio else ("diverged" if diverged else "done"))
+    ok_ct, worst_ct = _tracks(ctx.cfg, comp)
+    rows.append((f"compensated (continuous) tracks: worst RMS e_p per period <= {TRACKING_RMS_FRACTION:g} x RMS y_d",
+                 f"{worst_ct:.4g} <= {_tracking_limit(ctx.cfg):.4g}: {'yes' if ok_ct else 'NO'}"
+                 if worst_ct is not None else "no full period after the first"))
+    ok_sd, key_sd = _simulate_sampled_stage(ctx, rows)
+    key = (f"RMS ratio {', '.join(f'{x:.3g}' for x in np.ravel(ratio) if x is not None)}"
+           if ratio else ("diverged" if diverged else "done"))
+    return (rc == 0 and ok_ct and ok_sd), key + (f"; {key_sd}" if key_sd else "")
+
+
+#: the simulation check's tracking criterion: RMS e_p over every period after the first at most
+#: this fraction of RMS(y_d) = amplitude/sqrt(2). 1 would mean no better than y = 0; 0.1 is "the
+#: loop tracks", not a performance spec (the numbers are reported beside it).
+TRACKING_RMS_FRACTION = 0.1
+#: the sampled firmware loop is simulated in `run` when the scenario needs at most this many
+#: samples (20 s at 20 kHz is 4e5; the paper's Ts = 2e-8 s would be 1e9)
+SAMPLED_MAX_STEPS = 2_000_000
+
+
+def _tracking_limit(cfg):
+    return TRACKING_RMS_FRACTION * cfg["reference"]["amplitude"] / np.sqrt(2.0)
+
+
+def _tracks(cfg, m):
+    """(ok, worst RMS e_p over the periods after the first) of one run's metrics."""
+    rms = [p["rms_e"] for p in m.get("periods", [])]
+    if not rms or m.get("diverged"):
+        return (not m.get("diverged")), None
+    worst = None if any(r is None for r in rms) else max(rms)
+    return (worst is not None and worst <= _tracking_limit(cfg)), worst
+
+
+def _simulate_sampled_stage(ctx, rows):
+    """The firmware loop at target.sample_period (controller_step + plant_step of the model)."""
+    from piezoctl import simulate as sim
+
+    cfg = ctx.cfg
+    Ts, T = cfg["target"]["sample_period"], cfg["simulation"]["duration"]
+    n = int(round(T / Ts))
+    if n > SAMPLED_MAX_STEPS:
+        rows.append(("sampled firmware loop", f"not simulated: {n:.3g} samples at Ts = {Ts:.3g} s "
+                     f"(> {SAMPLED_MAX_STEPS:.0e}); the continuous loop stands for it"))
+        return True, ""
+    r = sim.simulate(cfg, loop="sampled", model=ctx.model, progress=None, decimate=max(1, n // 20000))
+    m = sim.metrics(r)
+    ctx.data["sampled_metrics"] = m
+    ok, worst = _tracks(cfg, m)
+    within = all(d.get("within", True) for d in m["adaptive"].values())
+    for per in m["periods"]:
+        rows.append((f"sampled firmware loop (Ts = {Ts:.3g} s): RMS / max |e_p| over [{per['t0']:g}, {per['t1']:g}] s",
+                     f"{per['rms_e']:.4g} / {per['max_abs_e']:.4g}" if per["rms_e"] is not None else "non-finite"))
+    rows += [("sampled firmware loop: diverged", str(bool(m["diverged"]))),
+             ("sampled firmware loop: adaptive parameters within their projection bounds", str(within)),
+             ("sampled firmware loop: max |v|", f"{m['max_abs_v']:.4g}" if m["max_abs_v"] is not None else "-"),
+             (f"sampled firmware loop tracks: worst RMS e_p per period <= {_tracking_limit(cfg):.4g}",
+              "yes" if ok else "NO")]
+    _claim(ctx, f"The firmware loop at the configured rate ({1 / Ts:.4g} Hz) tracks the paper's reference",
+           f"worst RMS e_p per period {worst:.3g} (limit {_tracking_limit(cfg):.3g})" if worst is not None
+           else "diverged or no full period", "holds" if ok else "does not hold")
+    return (ok and within), (f"sampled RMS {worst:.3g}" if worst is not None else "sampled: diverged")

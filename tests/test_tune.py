@@ -50,3 +50,34 @@ def test_candidate_config_passes():
         import pytest
         pytest.skip("configs/mcu-candidate.toml not present (run from the repo root)")
     assert gains.check_gains(cfg)["feasible"]
+
+
+def _sampled_metrics(cfg):
+    from piezoctl import simulate as sim
+    r = sim.simulate(cfg, loop="sampled", progress=None, decimate=200)
+    return sim.metrics(r)
+
+
+def test_mcu_20khz_config_tracks_in_the_sampled_loop():
+    """The shipped 20 kHz point passes run's simulation check: the firmware loop (controller_step +
+    plant_step at Ts = 50 us) over the paper's 20 s, RMS e_p of the second period <= 0.1 RMS(y_d),
+    every adaptive parameter inside its box (docs/verification.md: measured 0.0766)."""
+    import os
+    from piezoctl import stages
+    cfg = piezoctl.load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml"))
+    m = _sampled_metrics(cfg)
+    ok, worst = stages._tracks(cfg, m)
+    assert not m["diverged"] and ok, worst
+    assert all(d.get("within", True) for d in m["adaptive"].values())
+
+
+def test_first_20khz_point_fails_the_tracking_check():
+    """The earlier tuned point (k_pd 0.0244, lambda_p 123, Gamma 10) is sampled-stable but drifts
+    (W_hat): the simulation check must reject it, or the check would be vacuous."""
+    import os
+    from piezoctl import stages
+    cfg = piezoctl.load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml"))
+    cfg["gains"].update(lambda_p=122.881, k_pd=0.024414, k_b=190.063, K_pr=14.2572, young_weight=0.0441252,
+                        Gamma=10.0)
+    ok, worst = stages._tracks(cfg, _sampled_metrics(cfg))
+    assert not ok and worst > 1.0, worst

@@ -11,6 +11,14 @@ that k_pd in closed form (gains_for_k_pd: eps from C1, K_pr from C2, k_b from
 C3), until the frozen-parameter sampled loop is stable at the rate (spectral
 radius < 1 is not smooth in the gains, so it is searched, not optimized). If no
 k_pd works, the conflicting constraints are named and the exit code is 1.
+
+Lowering k_pd is not free: C1 ties the Young weight eps to k_pd, so C2 and C3 raise
+K_pr ~ 1/(2 eps) and k_b ~ K_pr^2/2, and k_b*mu*K_a is itself a fast loop. Below
+about half the k_pd found, no lambda_p is stable at 20 kHz (docs/verification.md).
+Among the stable points near it, search_lambda_p takes the one with the largest
+proportional gain k_pd*lambda_p: for a slow compensation error d_tau, (22) gives
+r_p ~ d_tau/(k_pd + b/(kc)), hence e_p ~ d_tau/(k_pd*lambda_p), so that product
+sets the tracking error the loop can reach at the rate.
 """
 from __future__ import annotations
 
@@ -115,12 +123,47 @@ def search_k_pd(cfg, Ts, margin=MARGIN, shrink=4.0, max_tries=12, refine=4, ts_m
     return g_lo, trace
 
 
+#: k_pd candidates below the largest stable one, tried for a larger k_pd*lambda_p
+K_PD_STEPS = (1.0, 2.0 ** -0.5, 0.5)
+LAMBDA_SPAN = 64.0     #: lambda_p searched in [rule value, LAMBDA_SPAN * rule value]
+LAMBDA_BISECT = 6      #: bisection steps in log lambda_p (a factor 64**(1/64) ~ 7 % at the end)
+
+
+def _largest_stable_lambda(cfg, g, Ts, trace, ts_margin=TS_MARGIN):
+    """Largest lambda_p in [g's, LAMBDA_SPAN * g's] (log bisection) with the loop stable at
+    ts_margin*Ts, or None when g's own lambda_p is not stable."""
+    lo, hi = g["lambda_p"], g["lambda_p"] * LAMBDA_SPAN
+    rho = _loop_rho(_with_gains(cfg, g, ts_margin * Ts))
+    trace.append((g["k_pd"], lo, rho))
+    if rho >= 1:
+        return None
+    for _ in range(LAMBDA_BISECT):
+        mid = _down((lo * hi) ** 0.5)
+        rho = _loop_rho(_with_gains(cfg, dict(g, lambda_p=mid), ts_margin * Ts))
+        trace.append((g["k_pd"], mid, rho))
+        lo, hi = (mid, hi) if rho < 1 else (lo, mid)
+    return lo
+
+
+def search_lambda_p(cfg, g, Ts, margin=MARGIN):
+    """(gains, trace): from gains g stable at Ts, the candidate k_pd in K_PD_STEPS * g's k_pd
+    (each with its gains_for_k_pd) and its largest stable lambda_p that maximise k_pd*lambda_p."""
+    best, trace = None, []
+    for f in K_PD_STEPS:
+        cand = g if f == 1.0 else gains_for_k_pd(cfg, g["k_pd"] * f, margin)
+        lam = _largest_stable_lambda(cfg, cand, Ts, trace)
+        if lam is not None and (best is None or cand["k_pd"] * lam > best["k_pd"] * best["lambda_p"]):
+            best = dict(cand, lambda_p=lam)
+    return best, trace
+
+
 def tune(cfg, sample_rate=None, margin=MARGIN):
     """Return (new cfg, report dict). report["ok"] is False with report["conflict"] when no gains work.
 
     Without a sample rate: ipopt, gains near the configured ones (eps fixed).
     With one: the largest k_pd whose minimal gains (gains_for_k_pd) are stable in
-    sampled data at TS_MARGIN*Ts (search_k_pd), then the full checks at the rate.
+    sampled data at TS_MARGIN*Ts (search_k_pd), the largest k_pd*lambda_p stable near it
+    (search_lambda_p), then the full checks at the rate.
     """
     if sample_rate is None:
         out = copy_config(cfg)
@@ -138,6 +181,8 @@ def tune(cfg, sample_rate=None, margin=MARGIN):
                 f"no k_pd in [{trace[-1][0]:.3g}, {trace[0][0]:.3g}] also gives sampled-data stability at "
                 f"{sample_rate:g} Hz (loop spectral radius {min(r for _, r in trace):.4g} at best)"])
             return out, report
+        new, lam_trace = search_lambda_p(cfg, new, Ts, margin)
+        report["lambda_search"] = [dict(k_pd=k, lambda_p=l, rho=r) for k, l, r in lam_trace]
         out = _with_gains(cfg, new, Ts)
         report.update(gains=new, solver_success=True)
     rep = gains.check_gains(out)
