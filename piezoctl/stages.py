@@ -309,7 +309,7 @@ def _simulate_sampled_stage(ctx, rows):
              ("sampled firmware loop: max |v|", f"{m['max_abs_v']:.4g}" if m["max_abs_v"] is not None else "-"),
              (f"sampled firmware loop tracks: worst RMS e_p per period <= {_tracking_limit(cfg):.4g}",
               "yes" if ok else "NO")]
-    _claim(ctx, f"The firmware loop at the configured rate ({1 / Ts:.4g} Hz) tracks the paper's reference",
+    _claim(ctx, f"The firmware loop at the configured rate ({1 / Ts:.6g} Hz) tracks the paper's reference",
            f"worst RMS e_p per period {worst:.3g} (limit {_tracking_limit(cfg):.3g})" if worst is not None
            else "diverged or no full period", "holds" if ok else "does not hold")
     return (ok and within), (f"sampled RMS {worst:.3g}" if worst is not None else "sampled: diverged")
