@@ -5,7 +5,9 @@ One command prints, for the float and the double build:
 * instructions per step of the generated ``piezo_ctrl_step_<sfx>`` and of the
   hand-written reference ``ref_step_<sfx>`` (bench/ref_step.c), by valgrind
   callgrind (``--toggle-collect`` on the step: inclusive of libm, repeatable),
-  and their ratio (goal: generated <= 1.0x hand-written);
+  and their ratio (goal: generated <= 1.0x hand-written), with the share of the 13 tanh
+  calls in each (the float build of the generated step calls its own float32 tanh, the
+  hand-written one glibc's tanhf) and the ratio without them;
 * host ns per step of both (best of 5 runs of 2e5 steps, gcc -O2), and the ratio;
 * the operation count of the expression graph of ``controller_step`` before and
   after ``casadi.cse`` (what the generated C executes): the lower bound.
@@ -146,12 +148,19 @@ def build_harness(gen: Path, prec: str, tmp: Path) -> Path:
     return exe
 
 
-def callgrind_per_step(exe: Path, fn: str, which: str, tmp: Path, n=N_CALLGRIND) -> float:
+def callgrind_per_step(exe: Path, fn: str, which: str, tmp: Path, n=N_CALLGRIND) -> tuple[float, float]:
+    """(instructions per step, of which in tanh): inclusive of libm; the tanh share is
+    every function named *tanh* or *expm1* (glibc's tanhf calls expm1f; the float build
+    of the generated step calls its own piezo_ctrl_tanhf), by callgrind_annotate."""
     out = tmp / f"cg.{fn}.out"
     subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", f"--toggle-collect={fn}",
                     str(exe), str(n), which], capture_output=True, text=True, check=True)
     m = re.search(r"^(?:summary|totals): (\d+)", out.read_text(), flags=re.M)
-    return int(m.group(1)) / n
+    ann = subprocess.run(["callgrind_annotate", "--auto=no", "--threshold=100", str(out)], capture_output=True,
+                         text=True, check=True).stdout
+    tanh = sum(int(c.replace(",", "")) for c, name in re.findall(r"^\s*([\d,]+) \([^)]*\)\s+\S*?:(\S+)", ann, flags=re.M)
+               if "tanh" in name or "expm1" in name)
+    return int(m.group(1)) / n, tanh / n
 
 
 def ns_per_step(exe: Path, which: str) -> float:
@@ -184,12 +193,19 @@ def main(argv=None):
             sfx = host.SFX[prec]
             exe = build_harness(gen, prec, tmp)
             ns = {w: ns_per_step(exe, w) for w in ("gen", "ref")}
-            ir = {"gen": callgrind_per_step(exe, f"piezo_ctrl_step_{sfx}", "gen", tmp) if have_vg else float("nan"),
-                  "ref": callgrind_per_step(exe, f"ref_step_{sfx}", "ref", tmp) if have_vg else float("nan")}
+            nan2 = (float("nan"), float("nan"))
+            cg = {"gen": callgrind_per_step(exe, f"piezo_ctrl_step_{sfx}", "gen", tmp) if have_vg else nan2,
+                  "ref": callgrind_per_step(exe, f"ref_step_{sfx}", "ref", tmp) if have_vg else nan2}
+            ir = {k: v[0] for k, v in cg.items()}
+            th = {k: v[1] for k, v in cg.items()}
             print(f"{prec:6s}: instructions/step (callgrind) generated {ir['gen']:7.0f}, hand-written "
                   f"{ir['ref']:7.0f}, ratio {ir['gen'] / ir['ref']:.3f}x (goal <= 1.00x); "
                   f"ns/step (host -O2) generated {ns['gen']:6.1f}, hand-written {ns['ref']:6.1f}, "
                   f"ratio {ns['gen'] / ns['ref']:.2f}x")
+            print(f"        of which tanh (13 calls): generated {th['gen']:6.0f} "
+                  f"({'piezo_ctrl_tanhf' if prec == 'float' else 'libm tanh'}), hand-written {th['ref']:6.0f} "
+                  f"(libm); without tanh: {ir['gen'] - th['gen']:6.0f} vs {ir['ref'] - th['ref']:6.0f}, "
+                  f"ratio {(ir['gen'] - th['gen']) / (ir['ref'] - th['ref']):.3f}x")
         if not have_vg:
             print("valgrind not found: instruction counts are nan")
     return 0

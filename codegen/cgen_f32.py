@@ -16,6 +16,12 @@ about the tools").  This module rewrites the dumped source:
 
 The rewrite is textual but checked: :func:`audit` scans the result and
 raises if any double literal or double libm call survives in a float kernel.
+
+:data:`TANHF_C` is the float32 tanh the f32 controller kernel calls instead of
+newlib's ``tanhf`` (which pulls in ``expm1f``: 808 B of flash and about a third
+of the cycles of a step on the Cortex-M4F). Its error against the exact tanh is
+measured over every float32 (tests/test_codegen.py) and is the tanh error
+constant of the float tolerances (codegen/pil.py ``TANH_F32_ULP``/``TANH_F32_U``).
 """
 from __future__ import annotations
 
@@ -41,6 +47,61 @@ _NULL_WRITE = re.compile(r"if \(res\[(\d+)\]!=0\) ")
 _TRUTH = re.compile(r"\((a\d+)\?")
 _NOT = re.compile(r"\(!(a\d+)\)")
 _LOGIC = re.compile(r"\((a\d+)(&&|\|\|)(a\d+)\)")
+
+
+#: Name of the generated float32 tanh (a static function of piezo_ctrl_f32.c).
+TANHF_NAME = "piezo_ctrl_tanhf"
+
+#: The float32 tanh of the f32 controller kernel. Odd by construction (the sign
+#: is applied last; every other step sees |x| or x*x), |result| <= 1, NaN in ->
+#: NaN out, +-0 and tiny |x| -> x, +-Inf -> +-1. Three ranges of a = |x|:
+#:   a <= 2^-12:      x (tanh x = x(1 - x^2/3 + ...), relative error < 2^-25.6);
+#:   a < 0.7:         x + x*s*P(s), s = x^2, P degree 4 (minimax, Lawson, of
+#:                    (tanh x - x)/x^3 in s, weighted by x^3/tanh x): the
+#:                    rounding of the correction is damped by |x s P| <= 0.1|x|;
+#:   0.7 <= a < 9.1:  1 - 2/(e^2a + 1), e^2a = 2^k e^r with k = round(2a/ln 2),
+#:                    r = 2a - k ln2 (Cody-Waite, ln2_hi has 16 bits so k*ln2_hi
+#:                    is exact), e^r = 1 + r + r^2 Q(r), Q degree 4 (minimax of
+#:                    (e^r - 1 - r)/r^2 on |r| <= ln2/2), k in [2, 26];
+#:   a >= 9.1:        +-1 (tanh 9.1 = 1 - 2.5e-8 rounds to 1 in float32).
+#: Only + - * / and compares in float (no libm call apart from the inline
+#: fabsf); -std=c99 does not contract, so the host and the Cortex-M4F round
+#: every operation identically and one exhaustive host run measures both.
+TANHF_C = """\
+/* Float32 tanh of the kernel (codegen/cgen_f32.py TANHF_C): max error 1.07 ulp
+ * (1.76 u = 2^-24 relative) against the exact tanh over every float32, measured
+ * exhaustively (tests/test_codegen.py); odd, monotone, |result| <= 1; NaN -> NaN,
+ * +-0 -> +-0, +-Inf -> +-1. */
+static float piezo_ctrl_tanhf(float x)
+{
+    float a = fabsf(x), s, p, t;
+    int k;
+    if (!(a > 2.44140625e-4f)) return x; /* |x| <= 2^-12, +-0, NaN */
+    if (a < 0.7f) {
+        s = x * x;
+        p = -0.0051386053673923016f;
+        p = p * s + 0.020091909915208817f;
+        p = p * s + -0.0535588376224041f;
+        p = p * s + 0.1332911103963852f;
+        p = p * s + -0.3333319127559662f;
+        return x + x * (s * p);
+    }
+    if (!(a < 9.1f)) return x < 0.0f ? -1.0f : 1.0f;
+    t = a * 2.8853900817779268f; /* 2/ln 2 */
+    k = (int)(t + 0.5f);         /* 2..26 */
+    t = (float)k;
+    s = (a + a) - t * 0.693145751953125f; /* ln 2 high part, exact product */
+    s = s - t * 1.428606765330187e-06f;   /* ln 2 low part */
+    p = 0.0013814615085721016f;
+    p = p * s + 0.008368711918592453f;
+    p = p * s + 0.04166838899254799f;
+    p = p * s + 0.1666652113199234f;
+    p = p * s + 0.4999999403953552f;
+    p = ((s + (s * s) * p) + 1.0f) * (float)(1u << k); /* e^2a */
+    t = 1.0f - 2.0f / (p + 1.0f);
+    return x < 0.0f ? -t : t;
+}
+"""
 
 
 class CodegenError(RuntimeError):
@@ -117,11 +178,31 @@ def postprocess(src: str, name: str, real: str) -> str:
         chunk = _TRUTH.sub(r"(!(\1>=0 && \1<=0)?", chunk)
         chunk = _NOT.sub(r"(\1>=0 && \1<=0)", chunk)
         out.append(chunk)
+    out = _drop_unused_helpers(out)
     text = "\n\n".join(out) + "\n"
     if real == "float":
         text = to_float32(text)
         audit_float32(text)
     return text
+
+
+def _drop_unused_helpers(chunks: list[str]) -> list[str]:
+    """Remove CasADi's static helpers (and their prefix #defines) that no other chunk
+    calls: the tape emitter writes fmin/fmax inline, which leaves casadi_fmin/fmax
+    unused (-Wunused-function)."""
+    helper = re.compile(r"static casadi_real (casadi_\w+)\(")
+    while True:
+        unused = {}
+        for i, c in enumerate(chunks):
+            m = helper.match(c.lstrip())
+            if m and not any(re.search(rf"(?<!\w){m.group(1)}\(", o) for j, o in enumerate(chunks) if j != i):
+                unused[i] = m.group(1)
+        if not unused:
+            return chunks
+        names = set(unused.values())
+        chunks = ["\n".join(ln for ln in c.splitlines()
+                            if not any(re.fullmatch(rf"#define {n} CASADI_PREFIX\(\w+\)", ln.strip()) for n in names))
+                  for i, c in enumerate(chunks) if i not in unused]
 
 
 def _code_only(text: str) -> str:

@@ -8,7 +8,7 @@ two runs give byte-identical output and ``--check`` is a plain comparison.
 What is generated (see generated/README.md, itself generated):
 
 generated/c/piezo_ctrl.h          CMSIS-DSP-like API, sizes, layouts, block map
-generated/c/piezo_ctrl_f32.c      float kernel (post-processed CasADi) + API
+generated/c/piezo_ctrl_f32.c      float kernel (the CSE'd tape, emitted here) + float32 tanh + API
 generated/c/piezo_ctrl_f64.c      double twin
 generated/c/piezo_plant.h         plant + Duhem step (closed-loop tests, fast simulation)
 generated/c/piezo_plant_f32.c, piezo_plant_f64.c
@@ -120,17 +120,29 @@ def casadi_dump(fun: ca.Function, real: str) -> str:
 # select. The emitter below prints the same tape instruction for instruction,
 # but with comparison/logic results as int locals and that add-of-two-halves
 # pattern as one C select. It is a pure rewrite: every arithmetic operation of
-# the tape is emitted once, in tape order, with the same operands; the fused add
-# was a + 0 (exact), so the rounding -- and the error analysis of
-# tests/test_sil.py and codegen/pil.py on this very tape -- is unchanged.
-# One SSA local per operation; the compiler allocates registers.
+# the tape is emitted once, with the same operands; the fused add was a + 0
+# (exact), so the rounding -- and the error analysis of tests/test_sil.py and
+# codegen/pil.py on this very tape -- is unchanged. Further:
+# * statement order: the tape's, with nodes pulled forward where that shortens
+#   live ranges (_schedule; dataflow order, so the same values);
+# * fmin/fmax as compare-and-select (_MINMAX), the negation of a comparison
+#   inlined at its uses, tanh as the generated float32 tanh in the float build
+#   (cgen_f32.TANHF_C);
+# * the non-finite check of the result (finite_check): z += r*0 for every stored
+#   computed output r, and the kernel returns 1 if z is NaN.
+# Locals are reused once dead; the compiler allocates registers.
 
 _BOOL_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_NOT: "!", ca.OP_AND: "&&", ca.OP_OR: "||",
              ca.OP_EQ: "==", ca.OP_NE: "!="}
 _BIN = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
 _CALL1 = {ca.OP_SQ: "casadi_sq", ca.OP_FABS: "casadi_fabs", ca.OP_TANH: "tanh", ca.OP_EXP: "exp",
           ca.OP_EXPM1: "expm1", ca.OP_SQRT: "sqrt"}
-_CALL2 = {ca.OP_FMIN: "casadi_fmin", ca.OP_FMAX: "casadi_fmax"}
+#: fmin(a, b) -> (a<b?a:b), fmax(a, b) -> (a>b?a:b): equal to fminf/fmaxf (and to the
+#: model) for all non-NaN operands, ties included (either operand, the same value;
+#: only the sign of a zero tie may differ). A NaN a gives b, as fmin/fmax do; a NaN b
+#: gives NaN where fmin/fmax would return a -- the result's non-finite check then
+#: rejects the step. NaN cannot arise from finite inputs except through an overflow.
+_MINMAX = {ca.OP_FMIN: "<", ca.OP_FMAX: ">"}
 _SELECT = -1  # pseudo-op: (c ? a : b)
 
 
@@ -191,38 +203,101 @@ def _live(nodes, outs):
     return live
 
 
-def _last_uses(nodes, live):
-    """node -> index of the last node that reads it."""
-    last = {}
-    for k in sorted(live):
-        for a in nodes[k][1]:
-            last[a] = k
-    return last
-
-
 def _decl(kind: str, prefix: str, n: int) -> list[str]:
     names = [f"{prefix}{i}" for i in range(n)]
     return [f"  {kind} " + ", ".join(names[i:i + 12]) + ";" for i in range(0, n, 12)]
 
 
-def tape_c_body(f: ca.Function) -> str:
+def _schedule(live, deps):
+    """A topological order of the live, non-virtual nodes: the tape order, except that a
+    node is pulled forward to right after its last operand as soon as doing so does not
+    add a live value (it is the last reader of one of its operands, or it is only
+    stored). CasADi orders the tape by output, so e.g. the residual of a compensated
+    sum (an output near the end of x_next) was computed long after its operands; pulled
+    forward, those operands die at once instead of occupying a register or a stack slot
+    through the rest of the kernel. Values are unchanged: every node computes the same
+    operation on the same operands, only the order of independent statements moves."""
+    order_in = [k for k in sorted(live) if k in deps]
+    consumers = {k: [] for k in order_in}
+    for k in order_in:
+        for d in deps[k]:
+            consumers[d].append(k)
+    remaining = {k: len(c) for k, c in consumers.items()}
+    done, order = set(), []
+
+    def emit(k):
+        done.add(k)
+        order.append(k)
+        for d in deps[k]:
+            remaining[d] -= 1
+
+    def gain(c):
+        kills = sum(1 for d in deps[c] if remaining[d] == 1)
+        return kills >= 1 or not consumers[c]
+
+    for k in order_in:
+        if k in done:
+            continue
+        emit(k)
+        todo = [k]
+        while todo:
+            x = todo.pop()
+            for c in consumers[x]:
+                if c not in done and all(d in done for d in deps[c]) and gain(c):
+                    emit(c)
+                    todo.append(c)
+    return order
+
+
+def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) -> str:
     """C statements evaluating f's tape (arg/res as in CasADi's calling convention).
 
-    Locals are reused once their value is dead (linear scan, one pool for reals, one
-    for ints), as CasADi does: a thousand single-use names cost the compiler nothing
-    but make cppcheck's value-flow analysis about 8x slower.
+    ``tanh`` is the function called for OP_TANH (the float build passes
+    cgen_f32.TANHF_NAME, the generated float32 tanh). With ``finite_check`` the
+    body also accumulates ``z += r*0.`` right after each computed real output r is
+    stored (r*0 is NaN iff r is NaN or +-Inf, else +-0: IEEE, never -ffast-math) and
+    the caller returns on z (see emit_kernel). Outputs that are inputs or constants
+    are not added: the API checks the measurement and the reference, and the state
+    is finite because only finite results are committed. Comparison results stored
+    as reals (0./1.) are finite and not added either.
+
+    Inputs and constants are written at each use; so is the negation of a comparison
+    (``(!b)``: no local of its own). The statements follow :func:`_schedule`. Locals
+    are reused once their value is dead (linear scan, one pool for reals, one for
+    ints), as CasADi does: a thousand single-use names cost the compiler nothing but
+    make cppcheck's value-flow analysis about 8x slower.
     """
     nodes, outs = _tape_nodes(f)
     _fuse_selects(nodes)
     live = _live(nodes, outs)
-    last = _last_uses(nodes, live)
     is_bool = [op in _BOOL_OPS for op, _, _ in nodes]
+    not_of_bool = {k for k in live if nodes[k][0] == ca.OP_NOT and is_bool[nodes[k][1][0]]}
+    virtual = {k for k in live if nodes[k][0] in (ca.OP_INPUT, ca.OP_CONST)} | not_of_bool
+
+    def base(a):  # the local an operand reads (through inlined negations)
+        while a in not_of_bool:
+            a = nodes[a][1][0]
+        return a
+
+    stores = {}
+    for i, j, k in outs:  # each output is stored right after it is computed (short live ranges)
+        stores.setdefault(base(k), []).append((i, j, k))
+    deps = {k: list(dict.fromkeys(base(a) for a in nodes[k][1] if base(a) not in virtual))
+            for k in live if k not in virtual}
+    order = _schedule(live, deps)
+    pos = {k: n for n, k in enumerate(order)}
+    last = {}
+    for k in order:
+        for d in deps[k]:
+            last[d] = pos[k]
     names, free, size = {}, {True: [], False: []}, {True: 0, False: 0}
 
     def name(k):
         return names[k]
 
     def truth(k):  # a C int expression that is the truth of node k (NaN is true, as in C)
+        if k in not_of_bool:
+            return f"(!{truth(nodes[k][1][0])})"
         return name(k) if is_bool[k] else f"!({name(k)}>=0 && {name(k)}<=0)"
 
     def real(k):
@@ -230,7 +305,7 @@ def tape_c_body(f: ca.Function) -> str:
             return "arg[{}][{}]".format(*nodes[k][2])
         if nodes[k][0] == ca.OP_CONST:
             return _const_lit(nodes[k][2])
-        return f"({name(k)}?1.:0.)" if is_bool[k] else name(k)
+        return f"({truth(k)}?1.:0.)" if is_bool[k] else name(k)
 
     def allocate(k):
         b = is_bool[k]
@@ -240,33 +315,32 @@ def tape_c_body(f: ca.Function) -> str:
             names[k] = f"{'b' if b else 'r'}{size[b]}"
             size[b] += 1
 
-    stores = {}
-    for i, j, k in outs:  # each output is stored right after it is computed (short live ranges)
-        stores.setdefault(k, []).append((i, j))
     lines = []
-    for k, (op, a, extra) in enumerate(nodes):
-        if k not in live:
-            continue
-        if op in (ca.OP_INPUT, ca.OP_CONST):  # no local: inlined at each use (see real())
-            lines += [f"  res[{i}][{j}]={real(k)};" for i, j in stores.get(k, [])]
-            continue
+    for i, j, k in outs:  # outputs that are inputs or constants: first, no local
+        if base(k) in virtual:
+            lines.append(f"  res[{i}][{j}]={real(k)};")
+    for k in order:
+        op, a, extra = nodes[k]
         if op in _BIN:
             e = f"({real(a[0])}{_BIN[op]}{real(a[1])})"
         elif op == ca.OP_NEG:
             e = f"(-{real(a[0])})"
         elif op == ca.OP_TWICE:
             e = f"(2.*{real(a[0])})"
+        elif op == ca.OP_TANH:
+            e = f"{tanh}({real(a[0])})"
         elif op in _CALL1:
             e = f"{_CALL1[op]}({real(a[0])})"
-        elif op in _CALL2:
-            e = f"{_CALL2[op]}({real(a[0])},{real(a[1])})"
+        elif op in _MINMAX:  # a compare and a select, no libm call (NaN: see _MINMAX)
+            x, y = real(a[0]), real(a[1])
+            e = f"({x}{_MINMAX[op]}{y}?{x}:{y})"
         elif op in (ca.OP_LT, ca.OP_LE):
             e = f"({real(a[0])}{_BOOL_OPS[op]}{real(a[1])})"
         elif op in (ca.OP_EQ, ca.OP_NE):  # -Wfloat-equal: x == y as x >= y && x <= y
             eq = f"({real(a[0])}>={real(a[1])} && {real(a[0])}<={real(a[1])})"
             e = eq if op == ca.OP_EQ else f"(!{eq})"
-        elif op == ca.OP_NOT:
-            e = f"(!{name(a[0])})" if is_bool[a[0]] else f"({real(a[0])}>=0 && {real(a[0])}<=0)"
+        elif op == ca.OP_NOT:  # of a real (a negated comparison is inlined, see truth())
+            e = f"({real(a[0])}>=0 && {real(a[0])}<=0)"
         elif op in (ca.OP_AND, ca.OP_OR):
             e = f"({truth(a[0])}{_BOOL_OPS[op]}{truth(a[1])})"
         elif op == ca.OP_IF_ELSE_ZERO:
@@ -275,24 +349,35 @@ def tape_c_body(f: ca.Function) -> str:
             e = f"({truth(a[0])}?{real(a[1])}:{real(a[2])})"
         else:
             raise ValueError(f"tape emitter: unsupported CasADi operation {op}")
-        for x in dict.fromkeys(a):  # operands dead after this node free their local first
-            if last.get(x) == k and x in names:
+        for x in deps[k]:  # operands dead after this node free their local first
+            if last.get(x) == pos[k]:
                 free[is_bool[x]].append(names[x])
         allocate(k)
         lines.append(f"  {name(k)}={e};")
-        lines += [f"  res[{i}][{j}]={real(k)};" for i, j in stores.get(k, [])]
+        lines += [f"  res[{i}][{j}]={real(o)};" for i, j, o in stores.get(k, [])]
+        if finite_check and k in stores and not is_bool[k]:
+            lines.append(f"  z+={name(k)}*0.;")
         if k not in last:  # only stored: dead now
             free[is_bool[k]].append(names[k])
-    return "\n".join(_decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True]) + lines)
+    head = _decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True])
+    if finite_check:
+        head.append("  casadi_real z=0.;")
+    return "\n".join(head + lines)
 
 
-def emit_kernel(dump: str, f: ca.Function) -> str:
-    """CasADi's dump with the body of its tape function replaced by :func:`tape_c_body`."""
+def emit_kernel(dump: str, f: ca.Function, real: str = "double") -> str:
+    """CasADi's dump with the body of its tape function replaced by :func:`tape_c_body`.
+
+    The kernel returns 0, or 1 if a computed output is not finite (CasADi's
+    convention: non-zero is a failed evaluation); piezo_ctrl_step then does not
+    commit the result."""
     m = re.search(r"(static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
                   r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)(.*?)(\n  return 0;\n\})", dump, flags=re.S)
     if not m or dump.count("static int casadi_f") != 1:
         raise ValueError("tape emitter: CasADi dump does not have the expected single casadi_f0")
-    return dump[:m.start(2)] + tape_c_body(f) + dump[m.end(2):]
+    tanh = cgen_f32.TANHF_NAME if real == "float" else "tanh"
+    ret = "\n  return z<=0. ? 0 : 1;\n}"
+    return dump[:m.start(2)] + tape_c_body(f, tanh, True) + ret + dump[m.end(3):]
 
 
 # ------------------------------------------------------------------ header pieces
@@ -375,80 +460,83 @@ def _store_lines(text: str) -> dict:
 
 
 # ------------------------------------------------------------------ C files
-def _param_checks(M, real: str) -> str:
-    """C statements of piezo_ctrl_init's parameter validation (return on first failure)."""
-    Lp = M.layouts["p_ctrl"]
-    sizes = dict(Lp.fields)
-    c = []
-
-    def each(field, cond_fmt, code):
-        n = sizes[field]
-        if n == 1:
-            c.append(f"    if (!({cond_fmt.format(f'P->{field}')})) return {code};")
-        else:
-            c.append(f"    for (i = 0; i < {n}; ++i) if (!({cond_fmt.format(f'P->{field}[i]')})) return {code};")
-
-    for f, _ in Lp.fields:
-        each(f, "isfinite({0})", "PIEZO_CTRL_ERR_PARAM_NONFINITE")
-    for f in POSITIVE:
-        each(f, "{0} > 0", "PIEZO_CTRL_ERR_PARAM_GAIN")
-    for f in NONNEGATIVE:
-        each(f, "{0} >= 0", "PIEZO_CTRL_ERR_PARAM_GAIN")
-    c.append("    if (!(P->mu_max <= 1)) return PIEZO_CTRL_ERR_PARAM_BOUNDS;")
-    for lo, hi in ORDERED:
-        n = sizes[lo]
-        code = "PIEZO_CTRL_ERR_PARAM_LIMITS" if lo == "v_min" else "PIEZO_CTRL_ERR_PARAM_BOUNDS"
-        if n == 1:
-            c.append(f"    if (!(P->{lo} <= P->{hi})) return {code};")
-        else:
-            c.append(f"    for (i = 0; i < {n}; ++i) if (!(P->{lo}[i] <= P->{hi}[i])) return {code};")
-    # the range macros are double; compare in the API's precision (no double promotion)
-    c.append(f"    if (!(P->Ts >= ({real})PIEZO_CTRL_TS_MIN && P->Ts <= ({real})PIEZO_CTRL_TS_MAX))"
-             " return PIEZO_CTRL_ERR_PARAM_TS;")
-    for f, n in _init_fields(M):
-        cond = f"isfinite(P->init.{f}{{i}})"
-        if n == 1:
-            c.append(f"    if (!{cond.format(i='')}) return PIEZO_CTRL_ERR_PARAM_INIT;")
-        else:
-            c.append(f"    for (i = 0; i < {n}; ++i) if (!{cond.format(i='[i]')}) return PIEZO_CTRL_ERR_PARAM_INIT;")
-        if f in INIT_BOUNDS:
-            lo, hi = INIT_BOUNDS[f]
-            ix = "" if n == 1 else "[i]"
-            cond = f"P->init.{f}{ix} >= P->{lo}{ix} && P->init.{f}{ix} <= P->{hi}{ix}"
-            if n == 1:
-                c.append(f"    if (!({cond})) return PIEZO_CTRL_ERR_PARAM_INIT;")
-            else:
-                c.append(f"    for (i = 0; i < {n}; ++i) if (!({cond})) return PIEZO_CTRL_ERR_PARAM_INIT;")
-    return "\n".join(c)
+COMMIT_LOOP = """\
+    /* commit only a finite result: no NaN/Inf may enter the adaptive states */
+    if (piezo_ctrl_kernel_$SFX(S->arg, S->res, S->iw, S->w, 0) != 0) return PIEZO_CTRL_ERR_NONFINITE_RESULT;"""
 
 
-def _pack_params(M) -> str:
-    Lp = M.layouts["p_ctrl"]
-    c = []
-    for f, s in Lp.slices().items():
-        n = s.stop - s.start
-        if n == 1:
-            c.append(f"    S->p[PIEZO_CTRL_P_{f}] = P->{f};")
-        else:
-            c.append(f"    for (i = 0; i < {n}; ++i) S->p[PIEZO_CTRL_P_{f} + i] = P->{f}[i];")
-    return "\n".join(c)
+def _init_body(M, real: str) -> str:
+    """C statements of piezo_ctrl_init after the NULL test: pack P into S->p and the
+    initial state into S->x[2], validating as it goes (return on the first failure).
 
-
-def _pack_x0(M, sfx_lit: str) -> str:
-    L = M.layouts["x_ctrl"]
-    init = dict(_init_fields(M))
+    The rules and the order of their groups are those of piezoctl.config: every
+    parameter finite (NONFINITE), POSITIVE/NONNEGATIVE gains (GAIN), mu_max <= 1 and
+    the ORDERED bounds (BOUNDS), v_min <= v_max (LIMITS), Ts in the verified range
+    (TS), the initial estimates finite and within INIT_BOUNDS (INIT). Table-driven
+    (index tables into the packed vector) so that init stays small in flash; the
+    copy loops exit early on a failed test, so no compiler turns them into
+    memcpy/memset calls (the controller object needs no string function).
+    """
+    Lp, Lx = M.layouts["p_ctrl"], M.layouts["x_ctrl"]
+    init = _init_fields(M)
+    n_init = sum(n for _, n in init)
+    if [f for f, _ in Lx.fields[:len(init)]] != [f for f, _ in init]:
+        raise ValueError("x_ctrl must start with the initial-state fields of the params' init struct")
     x0 = _init_values(M)
-    c = []
-    for f, s in L.slices().items():
-        n = s.stop - s.start
-        dst = f"S->x0[PIEZO_CTRL_X_{f}" + (" + i]" if n > 1 else "]")
-        if f in init:
-            src = f"P->init.{f}" + ("[i]" if n > 1 else "")
-        else:
-            if np.any(x0[f] != x0[f][0]):
-                raise ValueError(f"x_ctrl.{f}: non-uniform fixed initial value")
-            src = _c_lit(x0[f][0], sfx_lit)
-        c.append(f"    {dst} = {src};" if n == 1 else f"    for (i = 0; i < {n}; ++i) {dst} = {src};")
+    fixed = [(f, x0[f]) for f, _ in Lx.fields[len(init):]]
+    for f, vals in fixed:
+        if np.any(vals != vals[0]):
+            raise ValueError(f"x_ctrl.{f}: non-uniform fixed initial value")
+
+    def scalars(fields):
+        return [i for f in fields for i in range(Lp.index(f).start, Lp.index(f).stop)]
+
+    def table(name, vals):
+        if not vals or max(vals) > 255:
+            raise ValueError(f"{name}: empty, or an index does not fit an unsigned char")
+        return f"    static const unsigned char {name}[{len(vals)}] = {{{', '.join(map(str, vals))}}};"
+
+    pos, nonneg = scalars(POSITIVE), scalars(NONNEGATIVE)
+    bounds = [(lo, hi) for lo, hi in ORDERED if lo != "v_min"]
+    ord_lo = scalars(lo for lo, _ in bounds)
+    ord_hi = scalars(hi for _, hi in bounds)
+    ib = [(Lx.index(f).start + i, Lp.index(lo).start + i, Lp.index(hi).start + i)
+          for f, n in init if f in INIT_BOUNDS for lo, hi in [INIT_BOUNDS[f]] for i in range(n)]
+    c = [table("pos", pos), table("nonneg", nonneg), table("ord_lo", ord_lo), table("ord_hi", ord_hi),
+         table("ib_x", [x for x, _, _ in ib]), table("ib_lo", [lo for _, lo, _ in ib]),
+         table("ib_hi", [hi for _, _, hi in ib]),
+         "    int i;",
+         f"    {real} v;",
+         f"    {real} *x0;",
+         "    if (S == 0 || P == 0) return PIEZO_CTRL_ERR_NULL;",
+         "    S->ready = 0;",
+         "    x0 = S->x[PIEZO_CTRL_X0];",
+         "    for (i = 0; i < PIEZO_CTRL_NP; ++i) {",
+         "        v = piezo_ctrl_param_$SFX(P, i);",
+         "        if (!isfinite(v)) return PIEZO_CTRL_ERR_PARAM_NONFINITE;",
+         "        S->p[i] = v;",
+         "    }",
+         f"    for (i = 0; i < {len(pos)}; ++i) if (!(S->p[pos[i]] > 0)) return PIEZO_CTRL_ERR_PARAM_GAIN;",
+         f"    for (i = 0; i < {len(nonneg)}; ++i) if (!(S->p[nonneg[i]] >= 0)) return PIEZO_CTRL_ERR_PARAM_GAIN;",
+         "    if (!(S->p[PIEZO_CTRL_P_mu_max] <= 1)) return PIEZO_CTRL_ERR_PARAM_BOUNDS;",
+         f"    for (i = 0; i < {len(ord_lo)}; ++i) if (!(S->p[ord_lo[i]] <= S->p[ord_hi[i]])) "
+         "return PIEZO_CTRL_ERR_PARAM_BOUNDS;",
+         "    if (!(S->p[PIEZO_CTRL_P_v_min] <= S->p[PIEZO_CTRL_P_v_max])) return PIEZO_CTRL_ERR_PARAM_LIMITS;",
+         # the range macros are double; compare in the API's precision (no double promotion)
+         f"    if (!(S->p[PIEZO_CTRL_P_Ts] >= ({real})PIEZO_CTRL_TS_MIN && S->p[PIEZO_CTRL_P_Ts] <= "
+         f"({real})PIEZO_CTRL_TS_MAX)) return PIEZO_CTRL_ERR_PARAM_TS;",
+         f"    for (i = 0; i < PIEZO_CTRL_NX; ++i) {{ /* the init values ({n_init}), then the fixed start (0) */",
+         f"        v = i < {n_init} ? piezo_ctrl_param_$SFX(P, PIEZO_CTRL_NP + i) : 0;",
+         "        if (!isfinite(v)) return PIEZO_CTRL_ERR_PARAM_INIT;",
+         "        x0[i] = v;",
+         "    }",
+         f"    for (i = 0; i < {len(ib)}; ++i)",
+         "        if (!(x0[ib_x[i]] >= S->p[ib_lo[i]] && x0[ib_x[i]] <= S->p[ib_hi[i]])) return PIEZO_CTRL_ERR_PARAM_INIT;"]
+    lit = PRECISIONS["float" if real == "float" else "double"][2]
+    for f, vals in fixed:  # fixed non-zero starting values (none in the default layout)
+        if vals[0] != 0:
+            sl = Lx.index(f)
+            c.append(f"    for (i = {sl.start}; i < {sl.stop}; ++i) x0[i] = {_c_lit(vals[0], lit)};")
     return "\n".join(c)
 
 
@@ -456,9 +544,11 @@ def _ctrl_c(M, cfg, prec: str, kernel_src: str, ws: dict) -> str:
     sfx, real, lit = PRECISIONS[prec]
     return _tmpl("piezo_ctrl.c.in").substitute(
         STAMP=stamp(cfg), SFX=sfx, SFXU=sfx.upper(), REAL=real, KERNEL=kernel_src,
+        MATH=(cgen_f32.TANHF_C + "\n") if prec == "float" else "",
         KNAME=f"{CTRL_KERNEL}_{sfx}", KSZ_ARG=ws["sz_arg"], KSZ_RES=ws["sz_res"], KSZ_IW=ws["sz_iw"],
-        KSZ_W=ws["sz_w"], PARAM_CHECKS=_param_checks(M, real), PACK_PARAMS=_pack_params(M),
-        PACK_X0=_pack_x0(M, lit), HALF=_c_lit(0.5, lit),
+        KSZ_W=ws["sz_w"], INIT_BODY=string.Template(_init_body(M, real)).substitute(SFX=sfx),
+        NINIT=sum(n for _, n in _init_fields(M)), HALF=_c_lit(0.5, lit),
+        COMMIT=string.Template(COMMIT_LOOP).substitute(SFX=sfx, REAL=real, ZERO=_c_lit(0.0, lit)),
         KNX=M.layouts["x_ctrl"].size, KNP=M.layouts["p_ctrl"].size)
 
 
@@ -566,7 +656,7 @@ def render(cfg, precisions=("float", "double")) -> dict:
             kf = kernel_function(M, key, name)
             dump = casadi_dump(kf, real)
             if key == "controller_step":  # the firmware step: typed selects (see emit_kernel)
-                dump = emit_kernel(dump, kf)
+                dump = emit_kernel(dump, kf, real)
             store[prec] = (cgen_f32.postprocess(dump, name, real), cgen_f32.work_sizes(dump, name))
     files = {}
     line_maps = {}

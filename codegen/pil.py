@@ -31,8 +31,11 @@ error analysis, one instruction at a time, vectorised over the vectors:
 * operand errors propagate with the operation's local Lipschitz factor
   (``e(a*b) = |b|e_a + |a|e_b + e_a e_b``, ``e(a/b) = (e_a + |a/b| e_b) /
   (|b| - e_b)``, fmin/fmax/fabs/neg are 1-Lipschitz and exact);
-* libm (expf, tanhf) is within ``LIBM_ULP`` = 2 float32 ulp of the exact
-  result (the figure used for newlib vs. numpy in tests/test_target.py);
+* libm (expf, expm1f) is within ``LIBM_ULP`` = 2 float32 ulp of the exact
+  result (the figure used for newlib vs. numpy in tests/test_target.py); the
+  controller's tanh is the generated ``piezo_ctrl_tanhf``, within
+  ``TANH_F32_ULP`` = 1.07 ulp (measured over every float32, see below), passed
+  as ``tanh_ulp`` by the callers that bound the controller kernel;
 * a constant is rounded to float32 once (the C literal carries ``f``);
 * a comparison is exact, but if its operands' difference lies within their
   error bound the float code may take the other branch: the vector is then
@@ -58,7 +61,25 @@ from . import target
 U32 = 2.0 ** -24          #: unit roundoff of float32, round to nearest
 U64 = 2.0 ** -53          #: the double model's own unit roundoff
 SUBNORMAL = 2.0 ** -149   #: absolute rounding floor (smallest subnormal)
-LIBM_ULP = 2.0            #: newlib expf/tanhf vs exact, in float32 ulp
+LIBM_ULP = 2.0            #: newlib expf/expm1f/tanhf vs exact, in float32 ulp
+#: Error bound of the generated float32 tanh (codegen/cgen_f32.py TANHF_C, called by
+#: the f32 controller kernel for every tape tanh) against the exact tanh, in float32
+#: ulp of the result: |t(x) - tanh x| <= TANH_F32_ULP * ulp(fl32(tanh x)), with
+#: ulp(y) = np.spacing(np.float32(|y|)) as in _libm_err. Derivation: measured, not
+#: estimated -- every positive finite float32 x (2^31 - 2^23 values; t is odd by
+#: construction, so negative x are the mirror image) evaluated with the host build
+#: of TANHF_C (-std=c99, no contraction: the operation-for-operation rounding of the
+#: Cortex-M4F build) against glibc's double tanh (error <= 1 double ulp, i.e.
+#: 2^-29 of a float32 ulp): max 1.0661 ulp at x = 0x1.8678c6p-1, rounded up here.
+#: tests/test_codegen.py repeats the exhaustive measurement (slow profile) and a
+#: sampled one (default profile) and fails if either exceeds this constant.
+TANH_F32_ULP = 1.07
+#: The same bound relative to the exact result, in u = 2^-24 (the unit of
+#: tests/test_sil.py's per-operation rounding |d_k| <= c u):
+#: |t(x) - tanh x| <= TANH_F32_U * u * |tanh x|. Measured in the same run: max
+#: 1.7550 u at x = 0x1.66dcc6p-1 (|x| <= 2^-12 returns x: relative error x^2/3 <
+#: 0.34 u).
+TANH_F32_U = 1.76
 PIL_MAIN = target.FIRMWARE_DIR / "pil_main.c"
 MODE_REPLAY, MODE_LOOP = 1, 2
 MIN_LOOP_SAMPLES = 10_000
@@ -96,8 +117,8 @@ def _round_err(r: np.ndarray) -> np.ndarray:
     return (U32 + U64) * np.abs(r) + SUBNORMAL
 
 
-def _libm_err(r: np.ndarray) -> np.ndarray:
-    return LIBM_ULP * np.spacing(np.abs(r).astype(np.float32)).astype(np.float64) + U64 * np.abs(r)
+def _libm_err(r: np.ndarray, ulp: float = LIBM_ULP) -> np.ndarray:
+    return ulp * np.spacing(np.abs(r).astype(np.float32)).astype(np.float64) + U64 * np.abs(r)
 
 
 def _minmax(op, a, b, ea, eb):
@@ -113,8 +134,8 @@ def _minmax(op, a, b, ea, eb):
     return r, np.where(certain_a, ea, np.where(certain_b, eb, np.maximum(ea, eb)))
 
 
-def _arith(op, a, b, ea, eb):
-    """(value, error) of one arithmetic instruction."""
+def _arith(op, a, b, ea, eb, tanh_ulp=LIBM_ULP):
+    """(value, error) of one arithmetic instruction (tanh within tanh_ulp ulp)."""
     with np.errstate(all="ignore"):
         if op == "ADD":
             r = a + b
@@ -152,7 +173,7 @@ def _arith(op, a, b, ea, eb):
             r = np.tanh(a)
             # tanh' = 1 - tanh^2 <= 1, and smaller away from 0
             slope = np.where(np.abs(a) > ea, 1 - np.tanh(np.abs(a) - ea) ** 2, 1.0)
-            return r, slope * ea + _libm_err(r)
+            return r, slope * ea + _libm_err(r, tanh_ulp)
         if op == "SQRT":
             r = np.sqrt(a)
             return r, np.where(a > ea, ea / (np.sqrt(np.maximum(a - ea, 0)) + r), np.sqrt(ea)) + _round_err(r)
@@ -179,7 +200,7 @@ def _compare(op, a, b, ea, eb):
     return res.astype(float), near
 
 
-def _eval_tape(fn, inputs, n, flip=None):
+def _eval_tape(fn, inputs, n, flip=None, tanh_ulp=LIBM_ULP):
     """Evaluate fn's tape on the numeric inputs; see f32_bound.
 
     ``flip`` maps instruction index -> boolean row mask of comparisons to
@@ -220,7 +241,7 @@ def _eval_tape(fn, inputs, n, flip=None):
         else:
             b = val[i[1]] if len(i) > 1 else None
             eb = err[i[1]] if len(i) > 1 else None
-            val[o[0]], err[o[0]] = _arith(op, val[i[0]], b, err[i[0]], eb)
+            val[o[0]], err[o[0]] = _arith(op, val[i[0]], b, err[i[0]], eb, tanh_ulp)
         if o and op != "OUTPUT":
             if unit_out:  # both the exact and the float value lie in [-1, 1]
                 err[o[0]] = np.minimum(err[o[0]], 1 + np.abs(val[o[0]]))
@@ -241,14 +262,16 @@ def _unit_bounded(op, i, unit) -> bool:
     return False
 
 
-def f32_bound(fn: ca.Function, inputs) -> Bound:
+def f32_bound(fn: ca.Function, inputs, tanh_ulp: float = LIBM_ULP) -> Bound:
     """Float32 error bound of every output of ``fn`` at each input row.
 
-    ``inputs``: one (n, nnz_in(i)) array per input (already float32-rounded).
+    ``inputs``: one (n, nnz_in(i)) array per input (already float32-rounded);
+    ``tanh_ulp``: error of the C's tanh (TANH_F32_ULP for the controller kernel,
+    which calls the generated piezo_ctrl_tanhf; libm's LIBM_ULP otherwise).
     """
     inputs = [np.atleast_2d(np.asarray(x, dtype=float)) for x in inputs]
     n = inputs[0].shape[0]
-    outs, errs, near_at = _eval_tape(fn, inputs, n)
+    outs, errs, near_at = _eval_tape(fn, inputs, n, tanh_ulp=tanh_ulp)
     near = np.zeros(n, dtype=bool)
     for mask in near_at.values():
         near |= mask
@@ -258,7 +281,7 @@ def f32_bound(fn: ca.Function, inputs) -> Bound:
         flips = [{k: m} for k, m in near_at.items() if m.any()]
         if len(flips) > 1:
             flips.append({k: m for k, m in near_at.items() if m.any()})
-        alts = [_eval_tape(fn, inputs, n, flip=f)[:2] for f in flips]
+        alts = [_eval_tape(fn, inputs, n, flip=f, tanh_ulp=tanh_ulp)[:2] for f in flips]
     return Bound(outs, errs, alts, near)
 
 
@@ -611,7 +634,7 @@ def compare_replay(S: Setup, vec: Vectors, rows: np.ndarray) -> ReplayResult:
     P, xlabels = effective_map(S.M, 3)
     got = _eff(P, np.hstack([xn, v[:, None], tpd[:, None], sat[:, None]]))
     n = len(vec.x)
-    B = f32_bound(S.ctrl, [vec.x, vec.meas, vec.ref, np.tile(S.p_ctrl, (n, 1))])
+    B = f32_bound(S.ctrl, [vec.x, vec.meas, vec.ref, np.tile(S.p_ctrl, (n, 1))], TANH_F32_ULP)
     want, tol = _eff(P, np.hstack(B.values)), _eff(P, np.hstack(B.errors), err=True)
     ok_alt = np.zeros(n, dtype=bool)
     for alt_val, alt_err in B.alt:
@@ -676,7 +699,7 @@ def shadow_check(S: Setup, xp0, xc0, rows, refs):
     xp = np.vstack([xp0, rows[:, :npl]])
     xc = np.vstack([xc0, rows[:, npl:npl + nxc]])
     v = rows[:, npl + nxc]
-    Bc = f32_bound(S.ctrl, [xc[:-1], xp[:-1, :2], refs, np.tile(S.p_ctrl, (n, 1))])
+    Bc = f32_bound(S.ctrl, [xc[:-1], xp[:-1, :2], refs, np.tile(S.p_ctrl, (n, 1))], TANH_F32_ULP)
     ok_c, r_c = _accept(np.hstack([xc[1:], v[:, None]]), Bc, (0, 1), effective_map(S.M, 1)[0])
     Bp = f32_bound(S.plant, [xp[:-1], xc[:-1, S.v_index:S.v_index + 1], v[:, None],
                              np.full((n, 1), S.Ts), np.tile(S.p_plant, (n, 1))])
@@ -701,7 +724,7 @@ def _local_errors(S: Setup, Z: np.ndarray, V: np.ndarray, refs: np.ndarray):
     npl = S.M.layouts["x_plant"].size
     n = len(refs)
     xp, xc = Z[:-1, :npl], Z[:-1, npl:]
-    Bc = f32_bound(S.ctrl, [xc, xp[:, :2], refs, np.tile(S.p_ctrl, (n, 1))])
+    Bc = f32_bound(S.ctrl, [xc, xp[:, :2], refs, np.tile(S.p_ctrl, (n, 1))], TANH_F32_ULP)
     e_xc = Bc.errors[0] + _branch_spread(Bc, 0)
     e_v = (Bc.errors[1] + _branch_spread(Bc, 1)).ravel()
     v0 = xc[:, S.v_index:S.v_index + 1]

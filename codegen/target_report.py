@@ -354,7 +354,7 @@ def render_markdown(rep: TargetReport) -> str:
         "",
         "| function | bytes |",
         "|---|---|",
-        *[f"| `{k}` | {v} |" for k, v in rep.libm.items()],
+        *([f"| `{k}` | {v} |" for k, v in rep.libm.items()] or ["| (none) | 0 |"]),
         f"| **controller + libm (flash)** | **{rep.flash_bytes}** |",
         "",
         "## Stack",
@@ -365,7 +365,8 @@ def render_markdown(rep: TargetReport) -> str:
         "",
         "## External symbols",
         "",
-        "Controller object needs: " + ", ".join(f"`{s}`" for s in rep.external_symbols) + ".",
+        "Controller object needs: " + (", ".join(f"`{s}`" for s in rep.external_symbols)
+                                       or "no external symbol (no libm, libgcc or string function)") + ".",
         "",
         f"Double-precision symbols (`__aeabi_d*`, `__aeabi_f2d`, double libm): object "
         f"{rep.double_symbols_object or 'none'}, linked firmware {rep.double_symbols_firmware or 'none'}"

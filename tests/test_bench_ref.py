@@ -6,33 +6,55 @@ with the model's ``controller_step`` on Hypothesis draws (the state/input
 generator of tests/test_sil.py: physical ranges, projection bounds, switching
 points) and on states of the default closed loop, for both builds.
 
-Tolerance: the one derived in tests/test_sil.py (first-order running error
-bound of the tape, per output, with the branch-flip rule). It applies to the
-reference as it stands because the reference performs the same operations in
-the same association as symbolic/ (each sum left to right, dot products from
-index 0; see the header of ref_step.c): its rounding error has the bound B_C
-of the tape. Where it reassociated anything, that bound would not hold and
-this test would fail -- which is the point of running it. A double build
-within (B_64 + B_64)(1 + 2nu) is about 1e-15 relative: float64 rounding.
+Tolerance: the one derived in tests/test_sil.py (tests/_sil_support.py: running
+error bound of the tape, per output, with the branch-flip rule), with one change:
+the reference calls glibc's tanhf/tanh (documented <= 2 ulp = 4 u; measured over
+every float32 on this host's glibc 2.36: tanhf 2.19 ulp = 2.83 u), not the
+generated float32 tanh whose smaller bound (codegen.pil.TANH_F32_ULP) the float
+SIL tolerance uses, so its tanh rounding weight is 4 u in both builds. It applies
+to the reference as it stands because the reference performs the same operations
+in the same association as symbolic/ (each sum left to right, dot products from
+index 0; see the header of ref_step.c): its rounding error has the bound of the
+tape. Where it reassociated anything, that bound would not hold and this test
+would fail -- which is the point of running it.
 """
 from __future__ import annotations
 
 import ctypes
+from collections import Counter
 from pathlib import Path
 
+import casadi as ca
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import _sil_support as sup
 import test_sil as sil
-from piezoctl.codegen import host
+from piezoctl.codegen import generate, host, pil
 
 REF_SRC = Path(__file__).resolve().parents[1] / "bench" / "ref_step.c"
 N_CLOSED_LOOP = 3000   #: closed-loop samples; every 15th is checked (200 states)
 EVERY = 15
+#: the reference's tanh: glibc tanhf/tanh, 2 ulp = 4 u (see the module docstring)
+REF_TANH_WEIGHT = 2.0 * pil.LIBM_ULP
 
-gen_dir, model, errmodel = sil.gen_dir, sil.model, sil.errmodel  # shared session fixtures
+gen_dir, model = sil.gen_dir, sil.model  # shared session fixtures
+COUNTS = Counter()
+
+
+@pytest.fixture(scope="module")
+def ref_checker(model):
+    """test_sil's checker (same tape, effective map, surfaces) with the reference's
+    libm tanh weight in the float build."""
+    rounding = {prec: dict(w) for prec, w in sup.ROUNDING.items()}
+    rounding["float"][ca.OP_TANH] = REF_TANH_WEIGHT
+    tape = sup.TapeBound(generate.kernel_function(model, "controller_step", "piezo_ctrl_kernel"), rounding)
+    P, labels = sil.effective_rows(model)
+    cmp = sup.Comparator(tape, P, labels)
+    cmp.surfaces, cmp.surface_labels = tape.surfaces()
+    return cmp
 
 
 class RefLib:
@@ -90,11 +112,11 @@ def test_layouts_match_the_model(prec, refs, model):
 @pytest.mark.parametrize("prec", ["double", "float"])
 @settings(suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_ref_matches_model_on_draws(prec, data, errmodel, refs, model):
+def test_ref_matches_model_on_draws(prec, data, ref_checker, refs, model):
     x, xs = sil._draw_state(data, model)
     meas, ref = sil._draw_inputs(data)
     sil._draw_memory(data, x, xs, meas, ref)
-    sil._compare(errmodel, refs[prec], model, x, meas, ref, prec)
+    sil._compare(ref_checker, refs[prec], model, x, meas, ref, prec, COUNTS)
 
 
 @pytest.fixture(scope="module")
@@ -103,14 +125,13 @@ def closed_loop(model):
 
 
 @pytest.mark.parametrize("prec", ["double", "float"])
-def test_ref_matches_model_along_closed_loop(prec, closed_loop, errmodel, refs, model):
+def test_ref_matches_model_along_closed_loop(prec, closed_loop, ref_checker, refs, model):
     Xm, Xp, R = closed_loop
-    before = dict(sil.FLIP_COUNTS)
+    n = Counter()
     for i in range(0, Xm.shape[1] - 1, EVERY):
-        sil._compare(errmodel, refs[prec], model, Xm[:, i], Xp[0:2, i], R[i], prec)
-    n = {k: sil.FLIP_COUNTS[k] - before[k] for k in before}
+        sil._compare(ref_checker, refs[prec], model, Xm[:, i], Xp[0:2, i], R[i], prec, n)
     print(f"\nref_step {prec}: {n['draws']} closed-loop states, {n['near']} near a switch, "
-          f"{n['flipped']} on a flipped branch, {n['nonlinear']} beyond the first-order bound")
+          f"{n['flipped']} on a flipped branch, {n['beyond']} beyond the first-order bound")
     assert n["draws"] == len(range(0, Xm.shape[1] - 1, EVERY))
 
 

@@ -219,3 +219,182 @@ def test_sanitizers(tree, tmp_path):
     proc = subprocess.run([str(exe)], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 0 and proc.stdout.strip() == "0 0", proc.stdout + proc.stderr
     assert "runtime error" not in proc.stderr and "ERROR: AddressSanitizer" not in proc.stderr
+
+
+# ------------------------------------------------------------------ the generated float32 tanh
+#
+# codegen/cgen_f32.py TANHF_C is what the f32 kernel calls for every tape tanh; its
+# error bound (codegen/pil.py TANH_F32_ULP, TANH_F32_U) is what the float tolerances
+# use. These tests measure it against glibc's double tanh (<= 1 double ulp, i.e.
+# ~2^-29 float32 ulp): every positive float32 in the slow profile, every float32 of
+# the non-trivial branches (2^-13 <= |x| < 16) plus random bit patterns and the
+# special values in the default profile. Odd by construction: checked, then only
+# positive x are enumerated.
+TANH_HARNESS = r"""
+#include <math.h>
+#include <stdint.h>
+#include <stdio.h>
+#include <string.h>
+@TANHF@
+static float f_of(uint32_t b) { float x; memcpy(&x, &b, 4); return x; }
+static uint32_t bits(float x) { uint32_t b; memcpy(&b, &x, 4); return b; }
+static double maxulp, maxu; static float wulp, wu; static long bad_odd, bad_range, bad_mono;
+static void one(float x) {
+    float t = piezo_ctrl_tanhf(x), rf;
+    double r = tanh((double)x), e = fabs((double)t - r), s;
+    rf = (float)r;
+    s = (double)nextafterf(rf, INFINITY) - (double)rf; /* np.spacing(float32(|r|)), r >= 0 */
+    if (e / s > maxulp) { maxulp = e / s; wulp = x; }
+    if (r > 0 && e / (r * 0x1p-24) > maxu) { maxu = e / (r * 0x1p-24); wu = x; }
+    if (bits(piezo_ctrl_tanhf(-x)) != (bits(t) ^ 0x80000000u)) bad_odd++;
+    if (!(t >= 0.0f && t <= 1.0f)) bad_range++;
+}
+int main(int argc, char **argv) {
+    uint32_t lo, hi, b, s = 12345u; long n, i; float prev = 0.0f;
+    if (argc == 4 && argv[1][0] == 'r') {          /* r LO HI: every bit pattern in [LO, HI) */
+        sscanf(argv[2], "%x", &lo); sscanf(argv[3], "%x", &hi);
+        for (b = lo; b < hi; ++b) {
+            float x = f_of(b), t = piezo_ctrl_tanhf(x);
+            one(x);
+            if (t < prev) bad_mono++;
+            prev = t;
+        }
+    } else if (argc == 3 && argv[1][0] == 's') {   /* s N: N random positive finite floats */
+        sscanf(argv[2], "%ld", &n);
+        for (i = 0; i < n; ++i) {
+            s ^= s << 13; s ^= s >> 17; s ^= s << 5;
+            b = s & 0x7fffffffu;
+            if (b < 0x7f800000u) one(f_of(b));
+        }
+    } else return 2;
+    printf("%.6f %a %.6f %a %ld %ld %ld\n", maxulp, (double)wulp, maxu, (double)wu, bad_odd, bad_range, bad_mono);
+    return 0;
+}
+"""
+
+
+@pytest.fixture(scope="module")
+def tanh_exe(tmp_path_factory):
+    need(host.CC)
+    d = tmp_path_factory.mktemp("tanh")
+    (d / "tanh_check.c").write_text(TANH_HARNESS.replace("@TANHF@", cgen_f32.TANHF_C))
+    exe = d / "tanh_check"
+    # -std=c99: no contraction, one IEEE single operation per C operation, as on the M4F
+    host.run([host.CC, "-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror",
+              d / "tanh_check.c", "-o", exe, "-lm"], "tanh harness")
+    return exe
+
+
+def _tanh_runs(exe, argsets):
+    procs = [subprocess.Popen([str(exe), *a], stdout=subprocess.PIPE, text=True) for a in argsets]
+    rows = []
+    for p in procs:
+        out, _ = p.communicate(timeout=600)
+        assert p.returncode == 0
+        f = out.split()
+        rows.append((float(f[0]), float.fromhex(f[1]), float(f[2]), float.fromhex(f[3]), *map(int, f[4:])))
+    return rows
+
+
+def _assert_within_bound(rows):
+    from piezoctl.codegen import pil
+
+    ulp = max(r[0] for r in rows)
+    u = max(r[2] for r in rows)
+    print(f"\npiezo_ctrl_tanhf: max {ulp:.4f} ulp, {u:.4f} u (bounds {pil.TANH_F32_ULP}, {pil.TANH_F32_U})")
+    assert ulp <= pil.TANH_F32_ULP and u <= pil.TANH_F32_U
+    assert all(r[4:] == (0, 0, 0) for r in rows), rows  # odd, in [-1, 1], monotone
+    return ulp, u
+
+
+def test_generated_tanhf_is_in_the_float_kernel(tree):
+    text = (tree / "c" / "piezo_ctrl_f32.c").read_text()
+    assert cgen_f32.TANHF_C in text  # the function measured below, verbatim
+    assert text.count(f"{cgen_f32.TANHF_NAME}(") == 13 + 1  # every tape tanh, plus the definition
+    assert "tanhf(" not in text.replace(f"{cgen_f32.TANHF_NAME}(", "")
+    f64 = (tree / "c" / "piezo_ctrl_f64.c").read_text()
+    assert f"{cgen_f32.TANHF_NAME}(" not in f64 and f64.count("=tanh(") == 13  # f64 keeps libm tanh
+
+
+def test_generated_tanhf_special_values(tanh_exe, tmp_path):
+    src = tmp_path / "sp.c"
+    src.write_text("#include <math.h>\n#include <float.h>\n#include <stdio.h>\n" + cgen_f32.TANHF_C + r"""
+int main(void) {
+    const float xs[] = {0.0f, -0.0f, 1e-45f, -1e-45f, 1e-38f, 2.44140625e-4f, 0.7f, 9.1f, 20.0f,
+                        FLT_MAX, -FLT_MAX, INFINITY, -INFINITY};
+    unsigned i;
+    for (i = 0; i < sizeof xs / sizeof xs[0]; ++i) printf("%a %a\n", (double)xs[i], (double)piezo_ctrl_tanhf(xs[i]));
+    printf("nan %d\n", isnan(piezo_ctrl_tanhf(NAN)) ? 1 : 0);
+    return 0;
+}
+""")
+    exe = tmp_path / "sp"
+    host.run([host.CC, "-std=c99", "-O2", "-Wall", "-Werror", src, "-o", exe, "-lm"], "tanh specials")
+    out = subprocess.run([str(exe)], capture_output=True, text=True, check=True).stdout.splitlines()
+    for ln in out[:-1]:
+        x, t = (float.fromhex(v) for v in ln.split())
+        if abs(x) <= 2.0 ** -12:
+            assert t == x and np.signbit(t) == np.signbit(x)  # +-0 keep their sign, tiny x -> x
+        elif abs(x) >= 9.1:
+            assert t == np.sign(x)  # saturated, +-Inf included
+    assert out[-1] == "nan 1"
+
+
+def test_generated_tanhf_error_bound_sampled(tanh_exe):
+    """Default profile: every float32 with 2^-13 <= x < 16 (all non-trivial branches,
+    1.4e8 values) and 4e6 random positive bit patterns; 2 processes."""
+    _assert_within_bound(_tanh_runs(tanh_exe, [("r", "39000000", "3d000000"), ("r", "3d000000", "41800000"),
+                                               ("s", "4000000")]))
+
+
+@pytest.mark.slow  # ~35 s of CPU: every positive float32
+def test_generated_tanhf_error_bound_exhaustive(tanh_exe):
+    """The measurement behind pil.TANH_F32_ULP / TANH_F32_U: all 2^31 - 2^23 positive
+    finite float32 (and, by the oddness check, their negatives)."""
+    ulp, u = _assert_within_bound(_tanh_runs(tanh_exe, [("r", "00000001", "3f000000"),
+                                                         ("r", "3f000000", "7f800000")]))
+    assert ulp > 1.0  # the constants are this measurement, rounded up: not loose
+
+
+@pytest.mark.parametrize("prec", ["float", "double"])
+def test_reset_and_set_state_buffers(tree, prec):
+    """reset selects the initial state (no copy; steps never write it), set_state loads
+    through the scratch buffer (all-or-nothing), both across many steps."""
+    need(host.CC)
+    lib, new = loader.open_host(tree, prec)
+    M = piezoctl.build_model(piezoctl.load_config())
+    S = new()
+    ok = lib.status["PIEZO_CTRL_OK"]
+    assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == ok
+    x0 = S.state()
+    np.testing.assert_array_equal(x0, np.asarray(M.x0("x_ctrl"), dtype=lib.np))
+    for k in range(5):
+        assert S.step([0.1 * k, 0.0], [0.2, 0.1, 0.0])[0] == ok
+    x5 = S.state()
+    assert not np.array_equal(x5, x0)
+    assert S.reset() == ok
+    np.testing.assert_array_equal(S.state(), x0)  # the initial state survived five steps
+    bad = x5.copy()
+    bad[-3] = np.nan
+    assert S.set_state(bad) == lib.status["PIEZO_CTRL_ERR_NONFINITE_INPUT"]
+    np.testing.assert_array_equal(S.state(), x0)  # unchanged, although the scratch was written
+    assert S.set_state(x5) == ok
+    np.testing.assert_array_equal(S.state(), x5)
+    rc1, o1 = S.step([0.3, 0.0], [0.2, 0.1, 0.0])
+    assert S.set_state(x5) == ok and S.reset() == ok and S.set_state(x5) == ok
+    rc2, o2 = S.step([0.3, 0.0], [0.2, 0.1, 0.0])
+    assert rc1 == rc2 == ok and o1.v == o2.v
+    assert S.reset() == ok
+    np.testing.assert_array_equal(S.state(), x0)
+
+
+def test_controller_objects_need_no_library_function(tree):
+    """No memcpy/memset (early-exit copy loops, reset by buffer selection), no fminf/fmaxf
+    (inline selects) and, in the float build, no tanhf: nm -u of the host objects is empty
+    apart from libm's tanh in the double build."""
+    need(host.CC)
+    for prec, allowed in (("float", set()), ("double", {"tanh"})):
+        obj = host.compile_object(tree / "c" / f"piezo_ctrl_{host.SFX[prec]}.c", prec, "-O2")
+        undef = set(subprocess.run(["nm", "-u", str(obj)], capture_output=True, text=True,
+                                   check=True).stdout.split()) - {"U"}
+        assert undef <= allowed, (prec, undef)

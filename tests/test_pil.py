@@ -99,10 +99,13 @@ def test_symbol_check_passes_on_the_float_build(gen_c, firmware):
 def test_symbol_check_fails_on_a_double_promoting_build(gen_c, tmp_path):
     """A generator regression that calls double libm (tanh, fmax) from the float
     kernel, built with warnings muted: the check must flag object and ELF."""
+    from piezoctl.codegen import cgen_f32
+
     src = (gen_c / "piezo_ctrl_f32.c").read_text()
-    assert "tanhf(" in src and "fmaxf(" in src
+    call = f"={cgen_f32.TANHF_NAME}("  # a kernel statement r<k>=piezo_ctrl_tanhf(...)
+    assert call in src
     sloppy = tmp_path / "piezo_ctrl_f32.c"
-    sloppy.write_text(src.replace("tanhf(", "tanh(").replace("fmaxf(", "fmax("))
+    sloppy.write_text(src.replace(call, "=tanh(", 1).replace(call, "=(float)fmax(0.5,", 1))
     obj = target.compile_object(sloppy, tmp_path / "obj", [gen_c], ("-w",))
     plant = target.compile_object(gen_c / "piezo_plant_f32.c", tmp_path / "obj", [gen_c])
     main = target.compile_object(pil.PIL_MAIN, tmp_path / "obj", [gen_c])
@@ -139,7 +142,8 @@ def test_replay_agrees_with_model(setup, replay):
 def test_replay_check_detects_a_one_ulp_corruption(setup, replay):
     """v one float32 step outside its bound in one strictly compared vector: it must fail."""
     vec, rows = replay
-    B = pil.f32_bound(setup.ctrl, [vec.x, vec.meas, vec.ref, np.tile(setup.p_ctrl, (len(vec.x), 1))])
+    B = pil.f32_bound(setup.ctrl, [vec.x, vec.meas, vec.ref, np.tile(setup.p_ctrl, (len(vec.x), 1))],
+                      pil.TANH_F32_ULP)
     nx = setup.M.layouts["x_ctrl"].size
     i = int(np.flatnonzero(~B.near)[0])
     bad = rows.copy()
@@ -191,6 +195,8 @@ def test_report_writes_md_and_json(tmp_path, gen_c):
     md = (tmp_path / "target.md").read_text()
     assert rc == 0 and doc["double_free"]
     assert doc["controller_object"][".text"] > 0 and doc["stack_bytes"] > 0
-    assert "tanhf" in doc["libm"] and len(doc["instructions"]) == target_report.N_COUNT_VECTORS
+    # the controller calls no library function (own tanh, inline min/max, no memcpy/memset)
+    assert doc["libm"] == {} and doc["external_symbols"] == []
+    assert len(doc["instructions"]) == target_report.N_COUNT_VECTORS
     assert "assumed CPI" in md and "kHz" in md and doc["cpi"] >= 1.0
     assert not list(tmp_path.glob(".*tmp*"))  # atomic writes leave no temp file

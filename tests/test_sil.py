@@ -1,40 +1,114 @@
 """SIL equivalence: the host-compiled generated C against the evaluated Python model.
 
-Tolerance derivation (docs/performance.md, "Code generation"):
+What is compared
+----------------
+The C kernel ``piezo_ctrl_kernel_<sfx>`` (the CSE'd CasADi tape of controller_step,
+emitted instruction by instruction: codegen/generate.py ``kernel_function``,
+``tape_c_body``) and the loaded Python model (generated/python: the deserialized
+controller_step) get the same inputs; the float build and the model both get the
+float32-rounded inputs, so input rounding is not part of the comparison. Every draw
+passes the derived tolerance below (with the branch-flip rule) or fails: there is no
+other exit.
 
-The C executes the CasADi tape of controller_step (after CSE) in IEEE
-arithmetic (x86-64 SSE, FLT_EVAL_METHOD = 0, no -ffast-math, no FMA
-contraction under -std=c99). Model the rounding of every tape operation k as
-o_k -> o_k (1 + d_k):  |d_k| <= u for + - * / sq (correctly rounded) and
-|d_k| <= 4u for tanh/exp (glibc documents <= 2 ulp = 4u for tanhf/tanh, expf/exp
-<= 1 ulp); comparisons, min/max, |.|, negation, selections are exact.
-To first order the output error is sum_k (d out/d d_k) d_k, so
+Outputs are compared in *effective coordinates* (codegen/pil.py ``effective_map``, fed
+from the model's layout): a compensated accumulator hi + res (symbolic/projection.py
+``accumulate``/``proj_step_split``, and v_acc + v_res) is the one value hi + res. Its
+transfer test |res + inc| > 2^-12 |hi| may go either way in float and in exact
+arithmetic while hi + res is the same to rounding; in effective coordinates the two
+branches differ only by rounding, which each branch's own bound covers. Forms add
+exactly (P L), remainders add in absolute value (|P| R).
 
-    |C - exact| <= B = sum_k c_k u |d out / d d_k|           (per output)
+Tolerance derivation (implemented in tests/_sil_support.py)
+-----------------------------------------------------------
+The C evaluates the model's tape operation for operation, in order (x86-64 SSE,
+FLT_EVAL_METHOD = 0, no -ffast-math, no FMA contraction under -std=c99). Each rounded
+operation k gives  fl(r) = r (1 + delta_k) + eta_k  in C and likewise (in double) in the
+model, with
 
-The Jacobian is exact (CasADi AD of the tape replayed with the d_k as
-symbols), evaluated at the drawn point. The second-order remainder is
-relatively O(n u) with n ~ 700 operations: < 1e-4 of B in float32, covered by
-the factor (1 + 2 n u) below. The model (double) has its own bound B_64, so
-the test asserts |C - model| <= (B_C + B_64)(1 + 2 n u) + floor, with the
-absolute floor n * 2^-149 (float) / n * 2^-1074 (double), the most gradual
-underflow can add. The float C and the model get the same float32-rounded
-inputs, so input rounding is not part of the comparison.
+* |delta_k| <= w_k u:  w = 1 for + - * / x^2 (correctly rounded); tanh: float build =
+  the generated float32 tanh (codegen/cgen_f32.py TANHF_C), w = codegen.pil.TANH_F32_U
+  = 1.76, its error relative to the exact tanh measured over every float32 (the same
+  run's TANH_F32_ULP = 1.07 ulp would give 2 x 1.07, as k ulp(y) <= 2k u |y|); double
+  build = glibc tanh, 2 ulp, w = 4. ``_sil_support.ROUNDING`` is this table, one per
+  precision;
+* |eta_k| <= w_k 2^-150 (2^-1075 in double): rounding into the subnormal range;
+* a C literal is the constant rounded once (u |c|); comparisons, fmin/fmax, |.|, -x,
+  2x, selections and logic are exact; x + 0 and x * 2^k with an exact operand too.
 
-The tape replay is on the deserialized model function (no equation restated);
-the CSE'd C tape merges identical nodes, for which this bound is conservative
-(|J1| + |J2| >= |J1 + J2|).
+The tape is replayed in numpy (the replay equals the CasADi model bit for bit: asserted
+on every draw). Every node carries the deviation D = C - model as
 
-Branch flips: for each comparison and min/max of the tape the margin a - b
-is an extra output with its own bound; if |a - b| <= its bound, C may take
-either branch. Such draws accept the output of any combination of flipped
-near-ties (each evaluated with its own bound) and are counted.
+    D = L.d + r,   |d_k| <= beta_k = w_k^C u_C + w_k^64 u_64,   |r| <= R,
+
+(d_k = delta_k^C - delta_k^model), so |D| <= W = |L| beta + R. The rules are exact
+algebra around the model's values (operand deviations Da, Db bounded by Wa, Wb):
+
+* a +- b:  L = La +- Lb + (a +- b) e_k,  R = Ra + Rb + w u_C (Wa + Wb) + floor;
+* a * b:   L = b La + a Lb + ab e_k,  R = |b|Ra + |a|Rb + Wa Wb + w u_C (|b|Wa + |a|Wb + Wa Wb);
+* a / b:   (a+Da)/(b+Db) - a/b = (Da - q Db)/b - (Da - q Db) Db / (b (b + Db)), |b| > Wb
+           (a divisor whose interval contains 0 makes the bound infinite: that fails);
+* tanh:    Taylor at x with the Lagrange remainder (1/2) sup_[x-Wx, x+Wx] |tanh''| Wx^2,
+           or, when smaller, the monotone end-point enclosure
+           max(tanh(x + Wx) - tanh x, tanh x - tanh(x - Wx)) (form dropped, L = 0);
+* |a|:     sign(a) La when |a| > Wa, else the 1-Lipschitz bound Wa;
+* min/max: the selected operand's form when the operands' intervals are apart; otherwise
+           either operand may be selected in C: the selected form plus (Wa + Wb - gap)^+,
+           or the hull max(W_sel, W_other - gap), whichever is smaller.
+
+w u_C W is C's rounding of its own deviation (the second-order cross term) and products
+keep Wa Wb: nothing is truncated at first order, so the bound holds for deviations of
+any size. For an output row (effective coordinates, matrix P):
+|C - model| <= |P L| beta + |P| R, plus 2 u_64 |value| for the test's own double sums
+hi + res (one rounding on each side), times (1 + 2^-40) for computing the bound itself
+in double (the only non-rigorous part: it assumes no catastrophic cancellation among the
+form's coefficients). Checked independently: a float32 numpy emulation of the tape stays
+within every node's bound (400 draws, worst node 0.99999994 of its bound, at a saturated
+tanh whose argument may lie anywhere beyond -9: C's value is then exactly the interval's
+end -1). The bound is never looser than the former first-order one on any output.
+
+Large-error switch inputs
+-------------------------
+The firmware forms d tau_pd from exact input differences (symbolic/closed_loop.py
+``tau_pd_increment``): along a trajectory (steps ~1e-7) y - y_prev is exact (Sterbenz)
+and v'_nn = mu(k_b tau_pe + d tau_pd/Ts + r_p) only carries the rounding of its terms
+(its float32 bound is ~1.3e-3 along the default trajectory: the one-step checks stay in
+the first-order regime). The draws also take big steps (|y - y_prev| up to 0.5): then the
+difference rounds, and /Ts (2e-8) makes v'_nn's error ~k_pd u |dy| / Ts, 1e2..1e3 in
+float32 (6e2 for a step of 0.37). So it still happens. Seeking onto v'_nn = 0 (or
+landing within that of it), the sign of v'_nn, the step unit and
+tanh(a max(v'_nn, 0)/2)^k are genuinely uncertain, and so are the sigmoid units whose
+argument V_2^T [h; 1] carries 0.1 of that error. A first-order bound is invalid there (at
+a saturated tanh its slope is ~0 while C's argument may lie anywhere in the interval);
+this was the escape the old test counted as "nonlinear" and did not fail. Here the rules
+above bound it: the tanh units take the end-point enclosure, powers of them keep
+Wa Wb, fmax(v'_nn, 0) takes the hull, the step unit is a comparison group (either branch,
+below), and the rest (F_2 = W^T Theta, the W_hat, mu_hat, K_a_hat laws, v, observer) is
+propagated by the same rules. Draws where some tanh's bound differs from its first-order
+estimate (slope x argument bound) by more than 10 % are counted as "beyond first order".
+
+Branch flips
+------------
+Comparisons of the tape on the same pair of operand nodes form a group: C decides them
+by one sign of a - b. Its margin a - b has the bound |La - Lb| beta + Ra + Rb; every sign
+consistent with it is a branch C may have taken (a zero bound -- both sides exact, e.g.
+a state exactly on its projection bound -- allows none). A draw passes when some
+consistent combination of branches, each evaluated with its own bound, puts every row
+within bound. The search branches on the upstream-most near group whose reach
+(outputs and later groups, from the tape's dependency structure) contains an
+out-of-bound row; near groups with disjoint reach are decided independently (the 25
+W_hat transfer tests cost 25 evaluations, not 2^25). (If the parts' merged choice does not hold
+up -- a later choice moving an earlier group's margin -- the search is redone without
+decomposition; the accepted combination is re-evaluated as a whole, and each forced sign
+must still be allowed by its margin's bound there.) min/max and |.| need no search (their
+hull rules above cover either side). Draws within a bound of a surface (comparison,
+min/max or |.|) are counted as "near", those accepted only on another branch than the
+model's as "flipped". Elsewhere the tolerance is strict.
 """
 from __future__ import annotations
 
-import itertools
-import os
 import time
+import types
+from collections import Counter
 
 import casadi as ca
 import numpy as np
@@ -42,75 +116,13 @@ import pytest
 from hypothesis import HealthCheck, given, note, settings
 from hypothesis import strategies as st
 
-from piezoctl.codegen import host, loader
+import _sil_support as sil
+from piezoctl.codegen import generate, host, loader, pil
+from piezoctl.symbolic.layout import Layout
 
-GEN = None  # set by the session fixture below
-
-U = {"float": 2.0 ** -24, "double": 2.0 ** -53}
-FLOOR_UNIT = {"float": 2.0 ** -149, "double": 2.0 ** -1074}
-ROUNDED = {ca.OP_ADD: 1, ca.OP_SUB: 1, ca.OP_MUL: 1, ca.OP_DIV: 1, ca.OP_SQ: 1, ca.OP_TANH: 4,
-           ca.OP_EXP: 4, ca.OP_EXPM1: 4, ca.OP_SQRT: 1, ca.OP_LOG: 4}
-SWITCHES = (ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE, ca.OP_FMIN, ca.OP_FMAX)
-EXACT = (ca.OP_NEG, ca.OP_TWICE, ca.OP_FABS, ca.OP_NOT, ca.OP_AND, ca.OP_OR, ca.OP_IF_ELSE_ZERO,
-         ca.OP_FMIN, ca.OP_FMAX, ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE)
-FLIP_COUNTS = {"near": 0, "flipped": 0, "draws": 0, "nonlinear": 0}
-
-
-class ErrorModel:
-    """Replay of an SX tape with a rounding symbol per operation and a flip switch per branch."""
-
-    def __init__(self, f: ca.Function):
-        ins = [ca.SX.sym(f"in{i}", f.size1_in(i)) for i in range(f.n_in())]
-        n = f.n_instructions()
-        kinds = [f.instruction_id(k) for k in range(n)]
-        rk = [k for k in range(n) if kinds[k] in ROUNDED or kinds[k] == ca.OP_CONST]
-        sk = [k for k in range(n) if kinds[k] in SWITCHES]
-        d, s = ca.SX.sym("d", len(rk)), ca.SX.sym("s", len(sk))
-        dpos, spos = {k: i for i, k in enumerate(rk)}, {k: i for i, k in enumerate(sk)}
-        w, outs, margins = {}, [[None] * f.size1_out(i) for i in range(f.n_out())], [None] * len(sk)
-        self.weights = np.zeros(len(rk))
-        for k in range(n):
-            op, i, o = kinds[k], f.instruction_input(k), f.instruction_output(k)
-            if op == ca.OP_INPUT:
-                w[o[0]] = ins[i[0]][i[1]]
-                continue
-            if op == ca.OP_OUTPUT:
-                outs[o[0]][o[1]] = w[i[0]]
-                continue
-            if op == ca.OP_CONST:
-                val = ca.SX(f.instruction_constant(k))
-            elif len(i) == 1:
-                val = ca.SX.unary(op, w[i[0]])
-            else:
-                a, b = w[i[0]], w[i[1]]
-                val = ca.SX.binary(op, a, b)
-                if op in SWITCHES:
-                    j = spos[k]
-                    margins[j] = a - b
-                    other = (1 - val) if op in (ca.OP_LT, ca.OP_LE, ca.OP_EQ, ca.OP_NE) else \
-                        ca.SX.binary(ca.OP_FMAX if op == ca.OP_FMIN else ca.OP_FMIN, a, b)
-                    val = ca.if_else(s[j] > 0.5, other, val)
-            if k in dpos:
-                self.weights[dpos[k]] = ROUNDED.get(op, 1)  # constants: rounding of the literal
-                val = val * (1 + d[dpos[k]])
-            w[o[0]] = val
-        flat = ca.vertcat(*[ca.vertcat(*o) for o in outs])
-        allout = ca.vertcat(flat, *margins) if margins else flat
-        J = ca.jacobian(allout, d)
-        self.n_out = flat.shape[0]
-        self.n_ops = len(rk)
-        self.n_switch = len(sk)
-        self.fun = ca.Function("err", ins + [s], [ca.substitute(allout, d, 0 * d), ca.substitute(J, d, 0 * d)])
-
-    def evaluate(self, args, flips, precision):
-        """(values, bounds) of outputs and margins for the given flips (0/1 per switch)."""
-        val, J = self.fun(*args, flips)
-        val, J = np.array(val).ravel(), np.abs(np.array(J))
-        b = U[precision] * (J @ self.weights)
-        return val, b
-
-    def tolerance(self, b_c, b_64, precision):
-        return (b_c + b_64) * (1 + 2 * self.n_ops * U[precision]) + self.n_ops * FLOOR_UNIT[precision]
+U = sil.U
+#: near / flipped / beyond-first-order statistics: "kernel" (the random draws), "one_step" (trajectories)
+COUNTS = {"kernel": Counter(), "one_step": Counter()}
 
 
 # ------------------------------------------------------------------ fixtures
@@ -118,9 +130,8 @@ class ErrorModel:
 def gen_dir(tmp_path_factory):
     """A freshly generated tree (independent of the committed generated/)."""
     import piezoctl
-    from piezoctl.codegen import generate as g
     out = tmp_path_factory.mktemp("gen") / "generated"
-    g.write_tree(out, g.render(piezoctl.load_config()))
+    generate.write_tree(out, generate.render(piezoctl.load_config()))
     return out
 
 
@@ -136,9 +147,21 @@ def libs(gen_dir):
     return {p: loader.open_host(gen_dir, p) for p in ("float", "double")}
 
 
+def effective_rows(model, n_extra=3):
+    """codegen/pil.py's effective map on the loaded model's layout (a list of fields)."""
+    L = Layout("x_ctrl", list(model.layouts["x_ctrl"]))
+    P, labels = pil.effective_map(types.SimpleNamespace(layouts={"x_ctrl": L}), n_extra)
+    return P, labels + ["v", "tau_pd", "saturated"][:n_extra]
+
+
 @pytest.fixture(scope="session")
-def errmodel(model):
-    return ErrorModel(model.functions["controller_step"])
+def checker(model):
+    """Bound and branch search on the tape the C is emitted from (generate.kernel_function)."""
+    tape = sil.TapeBound(generate.kernel_function(model, "controller_step", "piezo_ctrl_kernel"))
+    P, labels = effective_rows(model)
+    cmp = sil.Comparator(tape, P, labels)
+    cmp.surfaces, cmp.surface_labels = tape.surfaces()
+    return cmp
 
 
 # ------------------------------------------------------------------ draws
@@ -199,15 +222,12 @@ def _f32(a):
     return np.asarray(a, dtype=np.float32).astype(np.float64)
 
 
-def _seek_switch(em, args, j, which, coord, lo, hi, prec):
+def _seek_switch(cmp, args, j, which, coord, lo, hi):
     """Move one input coordinate onto switching surface j (bisection on its margin)."""
-    flips = np.zeros(em.n_switch)
-
     def margin(c):
         a = [np.array(v, dtype=float) for v in args]
         a[which][coord] = c
-        val, _ = em.evaluate(a, flips, prec)
-        return val[em.n_out + j]
+        return float(cmp.surfaces(*a)[j])
 
     mlo, mhi = margin(lo), margin(hi)
     if not (np.isfinite(mlo) and np.isfinite(mhi)) or np.sign(mlo) == np.sign(mhi):
@@ -221,85 +241,127 @@ def _seek_switch(em, args, j, which, coord, lo, hi, prec):
     return 0.5 * (lo + hi)
 
 
-def _compare(em, lib, model, x, meas, ref, prec):
-    p = model.p_ctrl
-    args = [x, meas, ref, p]
-    if prec == "float":
-        args = [_f32(a) for a in args]
+def _inputs(model, x, meas, ref, prec):
+    args = [np.asarray(a, dtype=float) for a in (x, meas, ref, model.p_ctrl)]
+    return [_f32(a) for a in args] if prec == "float" else args
+
+
+def _c_outputs(lib, args):
     xn, v, tpd, sat = lib.kernel(*args)
-    c_out = np.concatenate([np.asarray(xn, dtype=float), [v, tpd, sat]])
-    m = [np.array(o).ravel() for o in model.functions["controller_step"](*args)]
-    m_out = np.concatenate(m)
-    base = np.zeros(em.n_switch)
-    val, b_c = em.evaluate(args, base, prec)
-    _, b_64 = em.evaluate(args, base, "double")
-    assert np.allclose(val[:em.n_out], m_out, rtol=1e-15, atol=1e-300), "replay differs from the model"
-    margins, mb = val[em.n_out:], b_c[em.n_out:] + b_64[em.n_out:]
-    # a zero bound means both sides are computed exactly (e.g. a state exactly on its
-    # projection bound): C and model take the same branch, no flip is possible
-    near = [j for j in range(em.n_switch) if 0 < mb[j] and abs(margins[j]) <= mb[j]]
-    FLIP_COUNTS["draws"] += 1
-    FLIP_COUNTS["near"] += bool(near)
-    # switches deciding the same |a - b| (e.g. x >= 0 and max(x, 0) of one jump block) flip together
-    groups = {}
-    for j in near:
-        groups.setdefault((abs(margins[j]), mb[j]), []).append(j)
-    groups = list(groups.values())
-    variants = [()] + [c for r in range(1, min(len(groups), 4) + 1) for c in itertools.combinations(groups, r)]
-    worst = None
-    for combo in variants:
-        flips = base.copy()
-        for g in combo:
-            flips[g] = 1
-        vv, bc = em.evaluate(args, flips, prec) if combo else (val, b_c)
-        _, b6 = em.evaluate(args, flips, "double") if combo else (None, b_64)
-        tol = em.tolerance(bc[:em.n_out], b6[:em.n_out], prec)
-        err = np.abs(c_out - vv[:em.n_out])
-        if np.all(err <= tol):
-            FLIP_COUNTS["flipped"] += bool(combo)
-            return
-        ratio = np.max(err / tol)
-        worst = ratio if worst is None else min(worst, ratio)
-    if near and prec == "float":
-        # The margin's own error bound is then large (e.g. v'_nn carries ulp(tau_pd)/Ts, about 8 at
-        # Ts = 1e-6 in float32) and the first-order model is no longer valid downstream of the
-        # switch (tanh^k has zero slope at 0). Counted and reported, not failed: docs/performance.md.
-        FLIP_COUNTS["nonlinear"] += 1
+    return np.concatenate([np.asarray(xn, dtype=float), [v, tpd, sat]])
+
+
+def _model_outputs(model, args):
+    return np.concatenate([np.array(o).ravel() for o in model.functions["controller_step"](*args)])
+
+
+def _assert_replay_is_model(cmp, args, replay, m_out):
+    """The replay the bound is built on is the model: the same tape in the same IEEE double
+    operations, so equal bit for bit (on another libm, within the double-vs-double bound)."""
+    if np.array_equal(replay, m_out):
         return
-    k = int(np.argmax(np.abs(c_out - m_out) / em.tolerance(b_c[:em.n_out], b_64[:em.n_out], prec)))
-    raise AssertionError(f"{prec}: near-switch ops {near}; output {k} C={c_out[k]!r} model={m_out[k]!r} tol="
-                         f"{em.tolerance(b_c[:em.n_out], b_64[:em.n_out], prec)[k]:.3e}; best err/tol {worst:.3g}")
+    ps = cmp.t.run(args, np.full((1, len(cmp.t.groups)), sil.FREE), "double")
+    tol = np.abs(ps.L) @ cmp.t.beta["double"] + ps.R
+    assert np.all(np.abs(replay - m_out) <= tol), "the replay of the tape differs from the model"
+
+
+def _tally(counts, prec, verdict):
+    for key in ("near", "flipped", "beyond"):
+        counts[key] += bool(getattr(verdict, key))
+        counts[f"{key}_{prec}"] += bool(getattr(verdict, key))
+    counts["draws"] += 1
+    counts[f"draws_{prec}"] += 1
+    if verdict.ok:
+        counts[f"ratio_{prec}"] = max(counts[f"ratio_{prec}"], verdict.ratio)
+
+
+def _compare(cmp, lib, model, x, meas, ref, prec, counts):
+    """C step vs model on one point: within the derived bound, or on a consistent other branch."""
+    args = _inputs(model, x, meas, ref, prec)
+    c_out = _c_outputs(lib, args)
+    verdict, root = cmp.check(args, cmp.P @ c_out, prec)
+    _assert_replay_is_model(cmp, args, root.val, _model_outputs(model, args)[None, :])
+    _tally(counts, prec, verdict)
+    assert verdict.ok, f"{prec}: {verdict.detail}"
+    return verdict
 
 
 @pytest.mark.parametrize("prec", ["double", "float"])
 @settings(suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
 @given(data=st.data())
-def test_kernel_matches_model(prec, data, errmodel, libs, model):
+def test_kernel_matches_model(prec, data, checker, libs, model):
     x, xs = _draw_state(data, model)
     meas, ref = _draw_inputs(data)
     lib = libs[prec][0]
     _draw_memory(data, x, xs, meas, ref)
     if data.draw(st.booleans()):  # put one input exactly onto a switching surface of the tape
-        j = data.draw(st.integers(0, errmodel.n_switch - 1))
+        j = data.draw(st.integers(0, len(checker.surface_labels) - 1))
         which, coord, lo, hi = data.draw(st.sampled_from([
             (0, xs["tau_hat"].start, -40.0, 40.0), (0, xs["v"].start, -100.0, 100.0),
             (0, xs["y_dot_prev"].start, meas[1] - 5, meas[1] + 5), (1, 1, -5.0, 5.0)]))
-        args = [x, meas, ref, model.p_ctrl]
-        c = _seek_switch(errmodel, args, j, which, coord, lo, hi, prec)
+        args = _inputs(model, x, meas, ref, prec)
+        c = _seek_switch(checker, args, j, which, coord, lo, hi)
         if c is not None:
             [x, meas][which][coord] = c
-            note(f"on switch {j} via input {which}[{coord}] = {c!r}")
-    _compare(errmodel, lib, model, x, meas, ref, prec)
+            note(f"on surface {checker.surface_labels[j]} via input {which}[{coord}] = {c!r}")
+    v = _compare(checker, lib, model, x, meas, ref, prec, COUNTS["kernel"])
+    note(f"near {v.near}, flipped {v.flipped}, beyond first order {v.beyond}, {v.runs} tape runs")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_large_error_switch_inputs(seed, checker, libs, model):
+    """Big input steps (rounded differences, / Ts) put ~1e2..1e3 of float32 error on v'_nn;
+    every switching surface reachable through y_dot_prev is sought exactly, v'_nn = 0
+    (the jump step and fmax(v'_nn, 0)) among them: each point passes the derived bound,
+    and the float ones include points beyond first order (see the module docstring)."""
+    rng = np.random.default_rng(seed)
+    xs = _layout(model, "x_ctrl")
+    x = np.array(model.x0["x_ctrl"], dtype=float)
+    x[xs["W_hat"]] = rng.uniform(-2, 2, xs["W_hat"].stop - xs["W_hat"].start)
+    x[xs["tau_hat"]], x[xs["v"]], x[xs["primed"]] = rng.uniform(-5, 5), rng.uniform(-10, 10), 1.0
+    x[xs["v_acc"]] = x[xs["v"]]
+    meas, ref = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 3)
+    x[xs["y_prev"]] = meas[0] - rng.uniform(0.2, 0.5)
+    x[xs["y_dot_prev"]] = meas[1] - rng.uniform(-0.5, 0.5)
+    x[xs["ref_prev"]] = ref - rng.uniform(-0.5, 0.5, 3)
+    counts = Counter()
+    for prec in ("double", "float"):
+        for j in range(len(checker.surface_labels)):
+            c = _seek_switch(checker, _inputs(model, x, meas, ref, prec), j, 0, xs["y_dot_prev"].start,
+                             meas[1] - 50, meas[1] + 50)
+            if c is not None:
+                x2 = x.copy()
+                x2[xs["y_dot_prev"]] = c
+                _compare(checker, libs[prec][0], model, x2, meas, ref, prec, counts)
+    print("\n" + _format_counts(counts))
+    assert counts["beyond_float"] > 0, "no point beyond first order: the large-error regime is not exercised"
+    _merge(COUNTS["kernel"], counts)  # reported with the draws
+
+
+def _merge(into, counts):
+    for k, v in counts.items():
+        into[k] = max(into[k], v) if k.startswith("ratio_") else into[k] + v
+
+
+def _format_counts(c):
+    parts = []
+    for prec in ("double", "float"):
+        if c[f"draws_{prec}"]:
+            parts.append(f"{prec}: {c[f'draws_{prec}']} draws, near a switching surface {c[f'near_{prec}']}, "
+                         f"accepted on a flipped branch {c[f'flipped_{prec}']}, beyond first order (large "
+                         f"switch-input error) {c[f'beyond_{prec}']}, max |dev|/bound {c[f'ratio_{prec}']:.3g}")
+    return "; ".join(parts)
 
 
 def test_report_branch_flips():
     """Prints the near-switch statistics of the draws above (run after them)."""
-    print(f"\nSIL draws: {FLIP_COUNTS['draws']}, within a derived eps of a switching surface: "
-          f"{FLIP_COUNTS['near']}, accepted on a flipped branch: {FLIP_COUNTS['flipped']}, "
-          f"near a switch beyond the first-order bound (float, not failed): {FLIP_COUNTS['nonlinear']}")
-    if FLIP_COUNTS["draws"] == 0:
+    c = COUNTS["kernel"]
+    print(f"\nSIL draws: {c['draws']}, within a derived eps of a switching surface: {c['near']}, "
+          f"accepted on a flipped branch: {c['flipped']}, beyond first order: {c['beyond']}\n  "
+          + _format_counts(c))
+    if c["draws"] == 0:
         pytest.skip("run together with test_kernel_matches_model to get the statistics")
-    assert FLIP_COUNTS["flipped"] <= FLIP_COUNTS["near"]
+    assert c["flipped"] <= c["near"]
 
 
 # ------------------------------------------------------------------ API behaviour
@@ -376,11 +438,24 @@ def _closed_loop_model(model, n):
     return Z[:nx], Z[nx:nx + 3], refs
 
 
-def one_step_checks(model, libs, errmodel, Xm, Xp, R, every):
-    """C stepped from the model's state at every `every`-th sample, derived tolerance (see top)."""
+def one_step_checks(model, libs, checker, Xm, Xp, R, every, counts=None):
+    """C stepped once from the model's state at every `every`-th sample: the same derived
+    bound and branch rule as the draws (no other exit), batched over the samples."""
+    counts = COUNTS["one_step"] if counts is None else counts
+    idx = np.arange(0, Xm.shape[1] - 1, every)
     for prec in ("double", "float"):
-        for i in range(0, Xm.shape[1] - 1, every):
-            _compare(errmodel, libs[prec][0], model, Xm[:, i], Xp[0:2, i], R[i], prec)
+        lib = libs[prec][0]
+        pts = [_inputs(model, Xm[:, i], Xp[0:2, i], R[i], prec) for i in idx]
+        args = [np.vstack([p[j] for p in pts]) for j in range(4)]
+        c_out = np.vstack([_c_outputs(lib, p) for p in pts])
+        verdicts, replay = checker.check_many(args, c_out @ checker.P.T, prec)
+        fc = model.functions["controller_step"].map(len(idx))
+        m_out = np.vstack([np.asarray(o) for o in fc(*[a.T for a in args])]).T
+        _assert_replay_is_model(checker, args, replay, m_out)
+        for i, v in zip(idx, verdicts):
+            _tally(counts, prec, v)
+            assert v.ok, f"{prec} one-step check at sample {i}: {v.detail}"
+    return counts
 
 
 def lockstep(model, libs, n):
@@ -413,9 +488,12 @@ def _report(res, names, Xm):
 def _assert_lockstep(res, sl, Xm, n):
     """double, free-running: accumulated rounding of n steps, <= n * 64 u_64 of the state scale
     (64 >= the ~40 roundings on the path of one state update, linear worst case in n).
-    float32 free-running is not bounded this way: the jump basis step at v'_nn = 0 flips between
-    the builds (v'_nn carries ulp(tau_pd)/Ts of rounding), so W_hat of that block walks off;
-    it is reported (the drift analysis), and each step is checked strictly by one_step_checks."""
+    float32 free-running is not bounded this way: the float build runs on its own rounded
+    states, and where v'_nn passes through 0 (direction reversals) the jump block's step
+    unit can differ between the builds for a few samples; its weight (W_hat of the v'_nn
+    block, k = 0) integrates that difference. It is reported (the drift analysis), and every
+    step is checked strictly from the model's state by one_step_checks (there v'_nn's float
+    bound is ~1e-3 along the trajectory, since d tau_pd is formed from exact differences)."""
     for prec in ("double",):
         for f, s in sl.items():
             scale = max(np.max(np.abs(Xm[s])), 1e-30)
@@ -425,23 +503,25 @@ def _assert_lockstep(res, sl, Xm, n):
             assert np.max(res[prec][s]) <= bound, f"{prec} {f}: {np.max(res[prec][s]):.3e} > {bound:.3e}"
 
 
-def test_lockstep_short(model, libs, errmodel):
+def test_lockstep_short(model, libs, checker):
     n = 2000
     res, names, Xm, Xp, R = lockstep(model, libs, n)
     _assert_lockstep(res, _report(res, names, Xm), Xm, n)
-    one_step_checks(model, libs, errmodel, Xm, Xp, R, every=20)
+    c = one_step_checks(model, libs, checker, Xm, Xp, R, every=20, counts=Counter())
+    print("one-step checks: " + _format_counts(c))
     assert np.all(np.isfinite(res["float"]))
 
 
 @pytest.mark.slow
-def test_lockstep_1e5(model, libs, errmodel):
+def test_lockstep_1e5(model, libs, checker):
     n = 100_000
     t = time.perf_counter()
     res, names, Xm, Xp, R = lockstep(model, libs, n)
     print(f"\nlockstep {n} steps in {time.perf_counter() - t:.1f} s")
     _assert_lockstep(res, _report(res, names, Xm), Xm, n)
-    one_step_checks(model, libs, errmodel, Xm, Xp, R, every=100)
-    print(f"one-step checks: {FLIP_COUNTS}")
+    t = time.perf_counter()
+    c = one_step_checks(model, libs, checker, Xm, Xp, R, every=100, counts=Counter())
+    print(f"one-step checks ({time.perf_counter() - t:.1f} s): " + _format_counts(c))
 
 
 def test_two_instances_do_not_interfere(model, libs):

@@ -348,3 +348,81 @@ def test_harness_io_hex_words_round_trip(tmp_path, toolchain):
     rc, out = target.run_qemu(elf, stdin, timeout=30)
     assert rc == 0
     assert out == b"0123456789abcdef 0000000000000001 fffffffffffffffe\ndeadbeef 00000007 00000000\n"
+
+
+# ------------------------------------------------------------- the generated float32 tanh on the core
+#
+# docs/performance.md and codegen/pil.py bound piezo_ctrl_tanhf by an exhaustive
+# host measurement; that holds for the Cortex-M4F only if the target build rounds
+# every operation as the host does (no contraction under -std=c99; VMLA/VMLS are
+# the unfused, twice-rounded VFP multiply-accumulates). Checked here bit for bit.
+TANH_WRAP_C = "#include <math.h>\n@TANHF@\nfloat tanh_under_test(float x);\n" \
+              "float tanh_under_test(float x) { return piezo_ctrl_tanhf(x); }\n"
+
+TANH_MAIN_C = r"""
+#include <stdio.h>
+#include "harness_io.h"
+float tanh_under_test(float x);
+
+int main(void)
+{
+    float x[16], y[16];
+    int n, i;
+    while ((n = hio_read_f32_line(stdin, x, 16u)) > 0) {
+        for (i = 0; i < n; ++i) y[i] = tanh_under_test(x[i]);
+        if (hio_write_f32_line(stdout, y, (size_t)n) != 0) return 2;
+    }
+    return 0;
+}
+"""
+
+TANH_HOST_C = r"""
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+@TANHF@
+int main(void) {
+    unsigned b; float x, y;
+    while (scanf("%x", &b) == 1) {
+        memcpy(&x, &b, 4); y = piezo_ctrl_tanhf(x); memcpy(&b, &y, 4); printf("%08x\n", b);
+    }
+    return 0;
+}
+"""
+
+
+def test_generated_tanhf_bit_identical_on_target(tmp_path, toolchain):
+    from piezoctl.codegen import cgen_f32, host
+
+    rng = np.random.default_rng(3)
+    bits = np.concatenate([
+        rng.integers(0x39000000, 0x41800000, 12000),           # 2^-13 <= |x| < 16: the polynomial branches
+        rng.integers(0, 0x7F800000, 3000),                      # any finite magnitude
+        np.array([0, 0x3F333333, 0x3F333334, 0x4111999A, 0x41119999, 0x39800000, 0x39800001,
+                  0x7F800000, 0x7FC00000, 0x00000001], dtype=np.int64)]).astype(np.uint32)
+    bits = np.concatenate([bits, bits | np.uint32(0x80000000)])  # and the negatives
+    bits = np.concatenate([bits, np.zeros((-len(bits)) % 16, dtype=np.uint32)])
+    x = bits.view(np.float32).reshape(-1, 16)
+
+    (tmp_path / "tanh_wrap.c").write_text(TANH_WRAP_C.replace("@TANHF@", cgen_f32.TANHF_C))
+    (tmp_path / "tanh_main.c").write_text(TANH_MAIN_C)
+    objs = [target.compile_object(tmp_path / n, tmp_path / "obj", [tmp_path]) for n in ("tanh_wrap.c", "tanh_main.c")]
+    elf = target.link_firmware(objs, tmp_path / "fw" / "tanh.elf", [tmp_path])
+    assert target.double_precision_symbols(target.defined_symbols(elf)) == []
+    rc, out = target.run_qemu(elf, target.encode_f32_lines(x), timeout=120)
+    assert rc == 0
+    on_target = target.decode_f32_lines(out).view(np.uint32).ravel()
+
+    if not host.have(host.CC):
+        pytest.skip("host gcc not found")
+    (tmp_path / "tanh_host.c").write_text(TANH_HOST_C.replace("@TANHF@", cgen_f32.TANHF_C))
+    exe = tmp_path / "tanh_host"
+    host.run([host.CC, "-std=c99", "-O2", "-Wall", "-Werror", tmp_path / "tanh_host.c", "-o", exe, "-lm"], "tanh host")
+    words = "\n".join(f"{w:08x}" for w in x.view(np.uint32).ravel()) + "\n"
+    import subprocess
+    on_host = np.array([int(t, 16) for t in subprocess.run([str(exe)], input=words, capture_output=True, text=True,
+                                                            check=True).stdout.split()], dtype=np.uint32)
+    assert on_target.shape == on_host.shape == (x.size,)
+    diff = np.flatnonzero(on_target != on_host)
+    assert diff.size == 0, [(hex(int(x.view(np.uint32).ravel()[i])), hex(int(on_target[i])), hex(int(on_host[i])))
+                            for i in diff[:5]]

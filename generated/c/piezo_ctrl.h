@@ -39,16 +39,37 @@
  *   (the result was computed into the instance's scratch buffer). So no NaN
  *   or Inf ever enters the adaptive states. On an error the caller should
  *   hold the previous command (out->v of the last successful step).
+ *   The test is in the kernel: every computed output r adds r*0 to a sum
+ *   (r*0 is NaN iff r is NaN or +-Inf, else +-0; IEEE arithmetic, which is
+ *   why the code must never be built with -ffast-math), and the kernel
+ *   returns 1 if the sum is NaN. Outputs that are copies of inputs (the
+ *   measurement and reference memory) or constants are finite already: the
+ *   inputs were checked, and the state is finite by this very rule.
+ *   min/max of the model are written as compare-and-select, (a<b?a:b) and
+ *   (a>b?a:b): equal to fminf/fmaxf for every non-NaN operand; a NaN can
+ *   only come from an overflow upstream, and the test above rejects it.
  *   init validates every parameter (finite, gains > 0, ordered bounds,
  *   PIEZO_CTRL_TS_MIN <= Ts <= PIEZO_CTRL_TS_MAX (the verified range),
  *   initial estimates within their bounds) and returns the first violated
  *   rule's code; an instance whose init failed refuses to step.
  *
+ * Float32 tanh: the f32 build does not call tanhf. Its kernel calls
+ * piezo_ctrl_tanhf, a static function of piezo_ctrl_f32.c (the odd rational
+ * polynomial / exp form documented there and in codegen/cgen_f32.py), whose
+ * error against the exact tanh is at most 1.07 ulp (1.76 u, u = 2^-24
+ * relative), measured over every float32 (newlib's tanhf pulled in expm1f:
+ * 808 B of flash and about a third of the cycles of a step on a Cortex-M4F).
+ * The f64 build calls libm's tanh. So the controller objects need no library
+ * function at all apart from <math.h>'s inline fabs/isfinite.
+ *
  * Memory: every state, the packed parameters and the kernel's work arrays
  * live in the instance (sizes are compile-time constants, checked against the
- * kernel in the .c files with the C99 negative-array idiom). No malloc, no
- * recursion, no mutable globals: instances are independent. Do not memcpy an
- * instance (it holds pointers into itself); init each one.
+ * kernel in the .c files with the C99 negative-array idiom). The state is
+ * x[cur] of three buffers: two ping-pong (state and scratch) and
+ * x[PIEZO_CTRL_X0], the initial state, which reset selects (no copy) and no
+ * step writes. No malloc, no recursion, no mutable globals, no memcpy/memset:
+ * instances are independent. Do not memcpy an instance (it holds pointers
+ * into itself); init each one.
  *
  * Block map (paper equation -> symbolic function -> C). The kernel is one
  * straight-line function per precision (a CSE'd CasADi tape: per-block C
@@ -57,16 +78,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:126; piezo_ctrl_f64.c:126
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:154; piezo_ctrl_f64.c:120
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:418; piezo_ctrl_f64.c:418
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:399; piezo_ctrl_f64.c:399
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:434; piezo_ctrl_f64.c:434
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:544-904; piezo_ctrl_f64.c:544-904
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:939; piezo_ctrl_f64.c:939
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:973; piezo_ctrl_f64.c:973
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:465-527; piezo_ctrl_f64.c:465-527
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:448; piezo_ctrl_f64.c:414
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:430; piezo_ctrl_f64.c:396
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:467; piezo_ctrl_f64.c:433
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:625-1033; piezo_ctrl_f64.c:591-999
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1069; piezo_ctrl_f64.c:1035
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1106; piezo_ctrl_f64.c:1072
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:501-577; piezo_ctrl_f64.c:467-543
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H
@@ -184,6 +205,9 @@ extern "C" {
 #define PIEZO_CTRL_P_V_2 28
 #define PIEZO_CTRL_P_N_V_2 50
 
+/* Index of the initial state in the instance's x[3][PIEZO_CTRL_NX] (reset selects it). */
+#define PIEZO_CTRL_X0 2
+
 /* Status codes: 0 ok, < 0 error. */
 #define PIEZO_CTRL_READY 0x50435452 /* "PCTR": instance initialised */
 #define PIEZO_CTRL_OK (0)
@@ -282,8 +306,8 @@ typedef struct {
 
 typedef struct {
     float p[PIEZO_CTRL_NP];      /* validated, packed parameters */
-    float x0[PIEZO_CTRL_NX];     /* initial state (reset) */
-    float x[2][PIEZO_CTRL_NX];   /* state and scratch (ping-pong) */
+    float x[3][PIEZO_CTRL_NX];   /* x[cur] is the state: x[0]/x[1] ping-pong (state and
+                                    scratch), x[PIEZO_CTRL_X0] the initial state (reset) */
     float out3[3];               /* kernel outputs v, tau_pd, saturated */
     int cur;                     /* index of the current state in x */
     int ready;                   /* PIEZO_CTRL_READY after a successful init */
@@ -306,7 +330,9 @@ const float *piezo_ctrl_state_f32(const piezo_ctrl_instance_f32 *S);
 /* Load a state (checkpoint restore, tests); rejects non-finite values, leaves
  * the state unchanged on error. The projection boxes are not re-checked. */
 int piezo_ctrl_set_state_f32(piezo_ctrl_instance_f32 *S, const float x[PIEZO_CTRL_NX]);
-/* The raw CasADi kernel (arg = {x, meas, ref, p}, res = {x_next, v, tau_pd, saturated}). */
+/* The raw CasADi kernel (arg = {x, meas, ref, p}, res = {x_next, v, tau_pd, saturated};
+ * outputs must not alias inputs). Returns 0, or 1 if a computed output is NaN or +-Inf
+ * (all outputs are written either way; outputs copied from inputs are not tested). */
 int piezo_ctrl_kernel_f32(const float **arg, float **res, int *iw, float *w, int mem);
 int piezo_ctrl_kernel_f32_casadi_real_size(void);
 int piezo_ctrl_kernel_f32_casadi_int_size(void);
@@ -397,8 +423,8 @@ typedef struct {
 
 typedef struct {
     double p[PIEZO_CTRL_NP];      /* validated, packed parameters */
-    double x0[PIEZO_CTRL_NX];     /* initial state (reset) */
-    double x[2][PIEZO_CTRL_NX];   /* state and scratch (ping-pong) */
+    double x[3][PIEZO_CTRL_NX];   /* x[cur] is the state: x[0]/x[1] ping-pong (state and
+                                    scratch), x[PIEZO_CTRL_X0] the initial state (reset) */
     double out3[3];               /* kernel outputs v, tau_pd, saturated */
     int cur;                     /* index of the current state in x */
     int ready;                   /* PIEZO_CTRL_READY after a successful init */
@@ -421,7 +447,9 @@ const double *piezo_ctrl_state_f64(const piezo_ctrl_instance_f64 *S);
 /* Load a state (checkpoint restore, tests); rejects non-finite values, leaves
  * the state unchanged on error. The projection boxes are not re-checked. */
 int piezo_ctrl_set_state_f64(piezo_ctrl_instance_f64 *S, const double x[PIEZO_CTRL_NX]);
-/* The raw CasADi kernel (arg = {x, meas, ref, p}, res = {x_next, v, tau_pd, saturated}). */
+/* The raw CasADi kernel (arg = {x, meas, ref, p}, res = {x_next, v, tau_pd, saturated};
+ * outputs must not alias inputs). Returns 0, or 1 if a computed output is NaN or +-Inf
+ * (all outputs are written either way; outputs copied from inputs are not tested). */
 int piezo_ctrl_kernel_f64(const double **arg, double **res, int *iw, double *w, int mem);
 int piezo_ctrl_kernel_f64_casadi_real_size(void);
 int piezo_ctrl_kernel_f64_casadi_int_size(void);
