@@ -54,52 +54,67 @@ TANHF_NAME = "piezo_ctrl_tanhf"
 
 #: The float32 tanh of the f32 controller kernel. Odd by construction (the sign
 #: is applied last; every other step sees |x| or x*x), |result| <= 1, NaN in ->
-#: NaN out, +-0 and tiny |x| -> x, +-Inf -> +-1. Three ranges of a = |x|:
-#:   a <= 2^-12:      x (tanh x = x(1 - x^2/3 + ...), relative error < 2^-25.6);
-#:   a < 0.7:         x + x*s*P(s), s = x^2, P degree 4 (minimax, Lawson, of
-#:                    (tanh x - x)/x^3 in s, weighted by x^3/tanh x): the
-#:                    rounding of the correction is damped by |x s P| <= 0.1|x|;
-#:   0.7 <= a < 9.1:  1 - 2/(e^2a + 1), e^2a = 2^k e^r with k = round(2a/ln 2),
+#: NaN out, +-0 and tiny |x| -> x, +-Inf -> +-1. The ranges are told apart on the
+#: bit pattern of a = |x| (unsigned compares with immediates the Cortex-M4 encodes
+#: directly: 0.75 and 16 are such bit patterns), the exp range first, as one
+#: unsigned range test, because it is the longest path (codegen/target_report.py
+#: static_bounds):
+#:   0.75 <= a < 16:  1 - 2/(e^2a + 1), e^2a = 2^k e^r with k = round(2a/ln 2),
 #:                    r = 2a - k ln2 (Cody-Waite, ln2_hi has 16 bits so k*ln2_hi
 #:                    is exact), e^r = 1 + r + r^2 Q(r), Q degree 4 (minimax of
-#:                    (e^r - 1 - r)/r^2 on |r| <= ln2/2), k in [2, 26];
-#:   a >= 9.1:        +-1 (tanh 9.1 = 1 - 2.5e-8 rounds to 1 in float32).
-#: Only + - * / and compares in float (no libm call apart from the inline
-#: fabsf); -std=c99 does not contract, so the host and the Cortex-M4F round
-#: every operation identically and one exhaustive host run measures both.
+#:                    (e^r - 1 - r)/r^2 on |r| <= ln2/2), k in [2, 46]; 2^k is
+#:                    added to the exponent field (exact); from a = 9.0109 on the
+#:                    result rounds to 1;
+#:   a <= 2^-12:      x (tanh x = x(1 - x^2/3 + ...), relative error < 2^-25.6);
+#:   a < 0.75:        x + x*s*P(s), s = x^2, P degree 5 (minimax, Lawson, of
+#:                    (tanh x - x)/x^3 in s, weighted by x^3/tanh x): the
+#:                    rounding of the correction is damped by |x s P| <= 0.154|x|;
+#:   a >= 16:         +-1 (+-Inf included); NaN: x.
+#: Only + - * / and compares in float (no libm call apart from the inline fabsf),
+#: integer adds and compares on the bit pattern; -std=c99 does not contract, so
+#: the host and the Cortex-M4F round every operation identically and one
+#: exhaustive host run measures both.
 TANHF_C = """\
 /* Float32 tanh of the kernel (codegen/cgen_f32.py TANHF_C): max error 1.07 ulp
- * (1.76 u = 2^-24 relative) against the exact tanh over every float32, measured
+ * (1.67 u = 2^-24 relative) against the exact tanh over every float32, measured
  * exhaustively (tests/test_codegen.py); odd, monotone, |result| <= 1; NaN -> NaN,
- * +-0 -> +-0, +-Inf -> +-1. */
+ * +-0 -> +-0, +-Inf -> +-1. The bit-pattern tests need a 32-bit unsigned int. */
+typedef char piezo_ctrl_tanhf_needs_32bit_unsigned[(sizeof(unsigned int) == sizeof(float)) ? 1 : -1];
 static float piezo_ctrl_tanhf(float x)
 {
+    union { float f; unsigned int u; } e;
     float a = fabsf(x), s, p, t;
     int k;
-    if (!(a > 2.44140625e-4f)) return x; /* |x| <= 2^-12, +-0, NaN */
-    if (a < 0.7f) {
+    e.f = a;
+    if (e.u - 0x3f400000u < 0x02400000u) { /* 0.75 <= |x| < 16 */
+        t = a * 2.8853900817779268f; /* 2/ln 2 */
+        k = (int)(t + 0.5f);         /* 2..46 */
+        t = (float)k;
+        s = (a + a) - t * 0.693145751953125f; /* ln 2 high part, exact product */
+        s = s - t * 1.428606765330187e-06f;   /* ln 2 low part */
+        p = 0.0013814615085721016f;
+        p = p * s + 0.008368711918592453f;
+        p = p * s + 0.04166838899254799f;
+        p = p * s + 0.1666652113199234f;
+        p = p * s + 0.4999999403953552f;
+        e.f = (s + (s * s) * p) + 1.0f; /* e^r */
+        e.u += (unsigned int)k << 23;   /* e^2a = 2^k e^r, exact */
+        t = 2.0f / (e.f + 1.0f);
+        return x < 0.0f ? t - 1.0f : 1.0f - t;
+    }
+    if (e.u < 0x3f400000u) {                  /* |x| < 0.75 */
+        if (e.u <= 0x39800000u) return x;     /* |x| <= 2^-12, +-0 */
         s = x * x;
-        p = -0.0051386053673923016f;
-        p = p * s + 0.020091909915208817f;
-        p = p * s + -0.0535588376224041f;
-        p = p * s + 0.1332911103963852f;
-        p = p * s + -0.3333319127559662f;
+        p = 0.0017369354609400034f;
+        p = p * s + -0.007657255046069622f;
+        p = p * s + 0.021452033892273903f;
+        p = p * s + -0.053892724215984344f;
+        p = p * s + 0.1333269476890564f;
+        p = p * s + -0.33333316445350647f;
         return x + x * (s * p);
     }
-    if (!(a < 9.1f)) return x < 0.0f ? -1.0f : 1.0f;
-    t = a * 2.8853900817779268f; /* 2/ln 2 */
-    k = (int)(t + 0.5f);         /* 2..26 */
-    t = (float)k;
-    s = (a + a) - t * 0.693145751953125f; /* ln 2 high part, exact product */
-    s = s - t * 1.428606765330187e-06f;   /* ln 2 low part */
-    p = 0.0013814615085721016f;
-    p = p * s + 0.008368711918592453f;
-    p = p * s + 0.04166838899254799f;
-    p = p * s + 0.1666652113199234f;
-    p = p * s + 0.4999999403953552f;
-    p = ((s + (s * s) * p) + 1.0f) * (float)(1u << k); /* e^2a */
-    t = 1.0f - 2.0f / (p + 1.0f);
-    return x < 0.0f ? -t : t;
+    if (e.u > 0x7f800000u) return x;          /* NaN */
+    return x < 0.0f ? -1.0f : 1.0f;           /* |x| >= 16, +-Inf */
 }
 """
 

@@ -70,16 +70,17 @@ LIBM_ULP = 2.0            #: newlib expf/expm1f/tanhf vs exact, in float32 ulp
 #: construction, so negative x are the mirror image) evaluated with the host build
 #: of TANHF_C (-std=c99, no contraction: the operation-for-operation rounding of the
 #: Cortex-M4F build) against glibc's double tanh (error <= 1 double ulp, i.e.
-#: 2^-29 of a float32 ulp): max 1.0661 ulp at x = 0x1.8678c6p-1, rounded up here.
+#: 2^-29 of a float32 ulp): max 1.0661 ulp at x = 0x1.8678c6p-1 (the exp range,
+#: 0.75 <= |x| < 16; the polynomial range 2^-12 < |x| < 0.75: 0.9046 ulp), rounded up here.
 #: tests/test_codegen.py repeats the exhaustive measurement (slow profile) and a
 #: sampled one (default profile) and fails if either exceeds this constant.
 TANH_F32_ULP = 1.07
 #: The same bound relative to the exact result, in u = 2^-24 (the unit of
 #: tests/test_sil.py's per-operation rounding |d_k| <= c u):
 #: |t(x) - tanh x| <= TANH_F32_U * u * |tanh x|. Measured in the same run: max
-#: 1.7550 u at x = 0x1.66dcc6p-1 (|x| <= 2^-12 returns x: relative error x^2/3 <
-#: 0.34 u).
-TANH_F32_U = 1.76
+#: 1.6685 u at x = 0x1.8326dp-1 (2^-12 < |x| < 0.75: 1.4624 u; |x| <= 2^-12 returns x:
+#: relative error x^2/3 < 0.34 u).
+TANH_F32_U = 1.67
 PIL_MAIN = target.FIRMWARE_DIR / "pil_main.c"
 MODE_REPLAY, MODE_LOOP = 1, 2
 MIN_LOOP_SAMPLES = 10_000

@@ -10,7 +10,10 @@ exec-trace method of ``target.count_instructions_qemu`` on vectors from the
 default closed loop, and converted to an upper-estimate cycle count by
 charging each traced instruction its Cortex-M4 TRM timing (``CYCLES``); the
 derived CPI is stated in the report, beside a pipelined (lower) estimate and
-the executed instruction mix it is weighted over. The controller object is
+the executed instruction mix it is weighted over. The traced states need not take
+the slowest branches, so ``static_bounds`` also bounds the step over every path of
+its call tree (longest path of the disassembly under the same cycle models); the
+rate goal is decided by the more conservative of the two. The controller object is
 measured at every level of ``OPT_LEVELS`` (-Os, the firmware default, and -O2):
 size against instructions.
 """
@@ -19,6 +22,7 @@ from __future__ import annotations
 import bisect
 import json
 import os
+import re
 import tempfile
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -61,12 +65,18 @@ class TargetReport:
     cpi: float                         # derived: cycles / instructions of the worst call
     clock_hz: float
     cpu_share: float
-    max_rate_hz: float                 # from the worst traced call
+    max_rate_hz: float                 # figure of record: min(traced_rate_hz, static_rate_hz)
     goals: dict = field(default_factory=dict)
     mix: dict = field(default_factory=dict)        # instruction class -> count (worst call)
     cycles_pipelined: list = field(default_factory=list)  # lower estimate per traced call
     variants: dict = field(default_factory=dict)   # optimisation level -> size/cost summary
     opt: str = "-Os"                   # optimisation level of the controller object
+    static_cycles: float = 0.0         # static longest path, upper estimate (static_bounds)
+    static_cycles_pipelined: float = 0.0  # static longest path, pipelined estimate
+    traced_rate_hz: float = 0.0        # from the worst traced call (upper estimate)
+    static_rate_hz: float = 0.0        # from the static longest path (upper estimate)
+    rate_basis: str = ""               # which figure decides the rate goal
+    static_note: str = ""              # why there is no static bound (empty if there is one)
 
     @property
     def double_free(self) -> bool:
@@ -220,8 +230,167 @@ def traced_cycles(elf: Path, stdin: bytes, func: str = STEP) -> list[int]:
     return calls
 
 
+# ---------------------------------------------------------------- static longest path
+
+_COND = ("eq", "ne", "cs", "cc", "hs", "lo", "mi", "pl", "vs", "vc", "hi", "ls", "ge", "lt", "gt", "le", "al")
+_MULTI_POP = ("pop", "ldm", "ldmia", "ldmfd")
+
+
+class StaticBoundError(ValueError):
+    """The call tree has no static bound: a loop, recursion, an indirect branch, or
+    control leaving a function's code other than by a call, a return or a tail call."""
+
+
+def _control(mnemonic: str, operands: str) -> tuple[str | None, bool, int | None]:
+    """(kind, conditional, direct target) of one Thumb instruction; kind is None (falls
+    through), "b" (jump), "call", "ret"; raises StaticBoundError on an indirect branch."""
+    m = mnemonic.split(".")[0].lower()
+    mt = re.match(r"([0-9a-f]+)\s*<", operands.split(",")[-1].strip())
+    tgt = int(mt.group(1), 16) if mt else None
+    regs = operands[operands.find("{") + 1:operands.find("}")] if "{" in operands else ""
+    for base in ("cbz", "cbnz"):
+        if m == base:
+            return "b", True, tgt
+    if m in ("tbb", "tbh") or m.startswith("blx"):
+        raise StaticBoundError(f"indirect branch: {mnemonic} {operands}")
+    for base, kind in (("bl", "call"), ("bx", "ret"), ("b", "b")):
+        # "bls"/"blt"/"ble"/"blo" are b + condition (checked first), not bl + s/t/e/o
+        if base == "bl" and m[1:] in _COND:
+            continue
+        if m.startswith(base) and (m == base or m[len(base):] in _COND):
+            cond = m != base and m[len(base):] != "al"
+            if kind == "ret" and operands.strip() != "lr":
+                raise StaticBoundError(f"indirect branch: {mnemonic} {operands}")
+            return kind, cond, tgt
+    for base in _MULTI_POP:
+        if m.startswith(base) and (m == base or m[len(base):] in _COND) and re.search(r"\bpc\b", regs):
+            return "ret", m != base, None
+    dest = operands.split(",")[0].strip()
+    if dest == "pc" and not m.startswith(("cmp", "cmn", "tst", "teq", "str", "vstr", "push", "stm")):
+        if m.startswith("ldr") and re.fullmatch(r"pc,\s*\[sp\],\s*#4", operands.strip()):
+            return "ret", m[3:] in _COND, None  # ldr pc, [sp], #4: pop {pc}
+        raise StaticBoundError(f"indirect branch: {mnemonic} {operands}")
+    return None, False, None
+
+
+def static_bounds(elf: Path, root: str = STEP) -> tuple[int, int]:
+    """Longest path in cycles through ``root`` and its callees, from the disassembly of
+    the linked ELF: (upper, pipelined), under the same per-instruction models as the
+    trace (``_cycles``, ``_cycles_pipelined``). Every conditional branch contributes the
+    worse of its two successors, every call the callee's own bound, so the figure covers
+    all inputs at once (a sound bound under the cycle model, not a path any input need
+    take). Conditional (IT-block) instructions are charged as executed. The pipelined
+    variant is a DP on (address, previous instruction a load/store); after a call the
+    previous instruction is taken as not a load/store (the callee returns by bx/pop),
+    the costlier case. Raises StaticBoundError on a loop, recursion, an indirect branch,
+    or control leaving a function other than by call, return or tail call."""
+    elf = Path(elf)
+    _, funcs = target._function_table(elf)
+    by_name = {n: (a, s) for a, s, n in funcs}
+    by_start = {a: n for a, s, n in funcs if s > 0}
+    dis = _disassembly(elf)
+    done: dict[str, tuple[int, int]] = {}
+    active: list[str] = []
+
+    def bound(name: str) -> tuple[int, int]:
+        if name in done:
+            return done[name]
+        if name in active:
+            raise StaticBoundError(f"recursion: {' -> '.join(active + [name])}")
+        if name not in by_name:
+            raise StaticBoundError(f"no symbol for {name}")
+        active.append(name)
+        a0, size = by_name[name]
+
+        def inside(a):
+            return a0 <= a < a0 + size and a in dis and not dis[a][0].startswith(".")
+
+        # edges[a] = [(taken, successor or None, callee or None)]
+        edges, order, state, stack = {}, [], {}, [(a0, 0)]
+        while stack:  # iterative DFS: post-order for the DP, grey nodes detect loops
+            a, i = stack.pop()
+            if i == 0:
+                if not inside(a):
+                    raise StaticBoundError(f"{name}: control reaches {a:#x}, outside its code")
+                state[a] = 1
+                m, o, sz = dis[a]
+                kind, cond, tgt = _control(m, o)
+                nxt = a + sz
+                if kind is None:
+                    e = [(False, nxt, None)]
+                elif kind == "ret":
+                    e = [(True, None, None)] + ([(False, nxt, None)] if cond else [])
+                elif kind == "call":
+                    callee = by_start.get((tgt or -1) & ~1)
+                    if callee is None:
+                        raise StaticBoundError(f"{name}: call at {a:#x} to {tgt} is not a known function")
+                    e = [(True, nxt, callee)] + ([(False, nxt, None)] if cond else [])
+                else:  # jump: inside, or a tail call to another function's entry
+                    if tgt is None:
+                        raise StaticBoundError(f"{name}: branch without target at {a:#x}")
+                    if inside(tgt):
+                        e = [(True, tgt, None)]
+                    elif tgt in by_start:
+                        e = [(True, None, by_start[tgt])]
+                    else:
+                        raise StaticBoundError(f"{name}: branch at {a:#x} leaves the function to {tgt:#x}")
+                    if cond:
+                        e.append((False, nxt, None))
+                edges[a] = e
+            succs = [s for _, s, _ in edges[a] if s is not None]
+            if i < len(succs):
+                stack.append((a, i + 1))
+                s = succs[i]
+                if state.get(s) == 1:
+                    raise StaticBoundError(f"{name}: loop at {s:#x}: no static bound without a loop bound")
+                if s not in state:
+                    stack.append((s, 0))
+            else:
+                state[a] = 2
+                order.append(a)
+        up: dict[int, int] = {}
+        lo: dict[tuple[int, bool], int] = {}
+        for a in order:  # successors first
+            m, o, _ = dis[a]
+            k = _klass(m, o)
+            best_up, best_lo = 0, [0, 0]
+            for taken, s, callee in edges[a]:
+                c_up = _cycles(m, o, taken)
+                cu, cl = bound(callee) if callee else (0, 0)
+                after_ls = k in ("load", "store") and callee is None
+                rest_up = up[s] if s is not None else 0
+                rest_lo = lo[(s, after_ls)] if s is not None else 0
+                best_up = max(best_up, c_up + cu + rest_up)
+                for prev_ls in (False, True):
+                    c_lo = _cycles_pipelined(k, c_up, taken, "load" if prev_ls else "")
+                    best_lo[prev_ls] = max(best_lo[prev_ls], c_lo + cl + rest_lo)
+            up[a] = best_up
+            lo[(a, False)], lo[(a, True)] = best_lo
+        active.pop()
+        done[name] = (up[a0], lo[(a0, False)])
+        return done[name]
+
+    return bound(root)
+
+
+def static_wcet(elf: Path, root: str = STEP, pipelined: bool = False) -> int:
+    """Static longest path of ``root`` in cycles (see static_bounds): upper estimate,
+    or the pipelined one."""
+    return static_bounds(elf, root)[1 if pipelined else 0]
+
+
 def _rate(cycles_per_step: float) -> float:
     return CPU_SHARE * CLOCK_HZ / cycles_per_step
+
+
+def _record(traced_upper: float, static_upper: float) -> float:
+    """Cycles of record for the rate goal: the more conservative (larger) of the two
+    upper estimates; the traced one alone if there is no static bound (NaN)."""
+    return traced_upper if not static_upper >= traced_upper else static_upper
+
+
+def _rate_basis(traced_upper: float, static_upper: float) -> str:
+    return "static longest path" if static_upper >= traced_upper else "worst traced call"
 
 
 #: optimisation levels measured for the controller object; the firmware requirement
@@ -249,7 +418,11 @@ def _measure_variant(gen_c: Path, work: Path, opt: str, stdin: bytes) -> dict:
     if len(traced) != len(counts):  # no usable trace: the stated fallback CPI
         traced = [{"upper": c * ASSUMED_CPI, "pipelined": c * ASSUMED_CPI, "mix": {}} for c in counts]
     worst = int(np.argmax(counts))
-    return dict(obj=obj, elf=elf, external=external, libm=libm, sizes=sizes, counts=counts,
+    try:
+        static_up, static_lo, static_note = *static_bounds(elf, STEP), ""
+    except StaticBoundError as e:  # stated in the report; the traced figure decides alone
+        static_up, static_lo, static_note = float("nan"), float("nan"), str(e)
+    return dict(static=static_up, static_pipelined=static_lo, static_note=static_note, obj=obj, elf=elf, external=external, libm=libm, sizes=sizes, counts=counts,
                 cycles=[t["upper"] for t in traced], pipelined=[t["pipelined"] for t in traced],
                 mix=traced[worst]["mix"],
                 flash=sizes[".text"] + sizes[".rodata"] + sizes[".data"] + sum(libm.values()),
@@ -258,7 +431,9 @@ def _measure_variant(gen_c: Path, work: Path, opt: str, stdin: bytes) -> dict:
 
 def _summary(v: dict) -> dict:
     up, lo, n = max(v["cycles"]), max(v["pipelined"]), max(v["counts"])
-    return {"controller_text": v["sizes"][".text"], "libm_bytes": sum(v["libm"].values()),
+    return {"static_upper": v["static"], "static_pipelined": v["static_pipelined"],
+            "rate_static_hz": _rate(v["static"]), "rate_static_pipelined_hz": _rate(v["static_pipelined"]),
+            "controller_text": v["sizes"][".text"], "libm_bytes": sum(v["libm"].values()),
             "flash_bytes": v["flash"], "stack_bytes": v["stack"].total, "instructions_max": n,
             "cycles_upper_max": up, "cycles_pipelined_max": lo, "cpi_upper": up / n, "cpi_pipelined": lo / n,
             "rate_upper_hz": _rate(up), "rate_pipelined_hz": _rate(lo), "rate_cpi1_hz": _rate(n)}
@@ -282,12 +457,16 @@ def measure(cfg, work_dir: Path, opt: str = "-Os") -> TargetReport:
         stack_unknown=v["stack"].unknown, external_symbols=v["external"],
         double_symbols_object=dbl_obj, double_symbols_firmware=dbl_elf,
         instructions=counts, cycles=cycles, cpi=max(cycles) / max(counts), clock_hz=CLOCK_HZ,
-        cpu_share=CPU_SHARE, max_rate_hz=_rate(max(cycles)), mix=v["mix"], cycles_pipelined=v["pipelined"],
-        variants={o: _summary(m) for o, m in meas.items()}, opt=opt)
+        cpu_share=CPU_SHARE, max_rate_hz=_rate(_record(max(cycles), v["static"])), mix=v["mix"],
+        cycles_pipelined=v["pipelined"], variants={o: _summary(m) for o, m in meas.items()}, opt=opt,
+        static_cycles=v["static"], static_cycles_pipelined=v["static_pipelined"],
+        traced_rate_hz=_rate(max(cycles)), static_rate_hz=_rate(v["static"]),
+        rate_basis=_rate_basis(max(cycles), v["static"]), static_note=v["static_note"])
     rep.goals = {
         "flash <= 8 KB (controller + libm)": rep.flash_bytes <= GOALS["flash_bytes"],
         "stack of one step <= 512 B": rep.stack_bytes <= GOALS["stack_bytes"],
-        ">= 20 kHz at 168 MHz, 50 % CPU": rep.max_rate_hz >= GOALS["rate_hz"],
+        f">= 20 kHz at 168 MHz, 50 % CPU (decided by the {rep.rate_basis}, upper estimate)":
+            rep.max_rate_hz >= GOALS["rate_hz"],
         "no double-precision symbol": rep.double_free,
     }
     return rep
@@ -323,16 +502,41 @@ def _cpi_lines(rep: TargetReport) -> list[str]:
     ]
 
 
+def _static_lines(rep: TargetReport) -> list[str]:
+    """The static longest path and the figure of record of the rate goal."""
+    rec = _record(max(rep.cycles), rep.static_cycles)
+    if rep.static_note:
+        return [f"No static longest path: {rep.static_note}. The rate goal is decided by the worst traced "
+                f"call alone: **{rep.max_rate_hz / 1e3:.1f} kHz**."]
+    return [
+        f"Static longest path of `{STEP}` (`target_report.static_bounds`, over the disassembly of the "
+        f"linked ELF, callees included): every branch and every tanh on its slowest path at once -- a "
+        f"sound bound under the cycle model, for every input, not a path the controller need take: "
+        f"**{rep.static_cycles:.0f} cycles** upper estimate ({rep.static_rate_hz / 1e3:.1f} kHz), "
+        f"{rep.static_cycles_pipelined:.0f} pipelined ({_rate(rep.static_cycles_pipelined) / 1e3:.1f} kHz). "
+        f"Conditional (IT-block) instructions are charged as executed; a loop, recursion or an indirect "
+        f"branch would make the analysis refuse.",
+        "",
+        f"Figure of record for the rate goal: the more conservative of the two upper estimates, here the "
+        f"**{rep.rate_basis}**: {rep.cpu_share:.2f} x {rep.clock_hz:.3g} / {rec:.0f} = "
+        f"**{rep.max_rate_hz / 1e3:.1f} kHz** (goal >= {GOALS['rate_hz'] / 1e3:.0f} kHz, i.e. <= "
+        f"{rep.cpu_share * rep.clock_hz / GOALS['rate_hz']:.0f} cycles per step).",
+    ]
+
+
 def _variant_lines(rep: TargetReport) -> list[str]:
     """-Os against -O2 for the controller object (size against instructions)."""
     lines = ["Controller object optimisation level (firmware default -Os; plant and harness always -Os):", "",
-             "| level | .text | + libm = flash | stack | instructions/step | cycles (pipelined..upper) | "
-             "CPI | kHz at 168 MHz / 50 % (upper..pipelined) |", "|---|---|---|---|---|---|---|---|"]
+             "| level | .text | + libm = flash | stack | instructions/step | traced cycles (pipelined..upper) | "
+             "CPI | traced kHz at 168 MHz / 50 % (upper..pipelined) | static cycles (pipelined..upper) | "
+             "static kHz (upper..pipelined) |", "|---|---|---|---|---|---|---|---|---|---|"]
     for o, v in rep.variants.items():
         lines.append(f"| {o} | {v['controller_text']} | {v['flash_bytes']} | {v['stack_bytes']} | "
                      f"{v['instructions_max']} | {v['cycles_pipelined_max']:.0f}..{v['cycles_upper_max']:.0f} | "
                      f"{v['cpi_pipelined']:.2f}..{v['cpi_upper']:.2f} | "
-                     f"{v['rate_upper_hz'] / 1e3:.1f}..{v['rate_pipelined_hz'] / 1e3:.1f} |")
+                     f"{v['rate_upper_hz'] / 1e3:.1f}..{v['rate_pipelined_hz'] / 1e3:.1f} | "
+                     f"{v['static_pipelined']:.0f}..{v['static_upper']:.0f} | "
+                     f"{v['rate_static_hz'] / 1e3:.1f}..{v['rate_static_pipelined_hz'] / 1e3:.1f} |")
     return lines
 
 
@@ -382,10 +586,12 @@ def render_markdown(rep: TargetReport) -> str:
         f"Cortex-M4 TRM timings at the upper end of each range, zero-wait-state flash (loads/stores 2, "
         f"taken branch 1+{BRANCH_REFILL}, LDM/STM/PUSH/POP 1+N, VMLA 3, VDIV/VSQRT 14, other 1): "
         f"max {max(rep.cycles):.0f} cycles per step, i.e. an assumed CPI of **{rep.cpi:.2f}**.",
-        f"Max loop rate at {rep.clock_hz / 1e6:.0f} MHz with {rep.cpu_share:.0%} CPU for the controller: "
-        f"{rep.cpu_share:.2f} x {rep.clock_hz:.3g} / {max(rep.cycles):.0f} = "
-        f"**{rep.max_rate_hz / 1e3:.1f} kHz** (at CPI 1.0: "
+        f"Loop rate of the worst traced call at {rep.clock_hz / 1e6:.0f} MHz with {rep.cpu_share:.0%} CPU for "
+        f"the controller: {rep.cpu_share:.2f} x {rep.clock_hz:.3g} / {max(rep.cycles):.0f} = "
+        f"{rep.traced_rate_hz / 1e3:.1f} kHz (at CPI 1.0: "
         f"{rep.cpu_share * rep.clock_hz / max(ins) / 1e3:.1f} kHz).",
+        "",
+        *_static_lines(rep),
         "",
         *_cpi_lines(rep),
         "",

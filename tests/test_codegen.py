@@ -320,8 +320,8 @@ def test_generated_tanhf_special_values(tanh_exe, tmp_path):
     src = tmp_path / "sp.c"
     src.write_text("#include <math.h>\n#include <float.h>\n#include <stdio.h>\n" + cgen_f32.TANHF_C + r"""
 int main(void) {
-    const float xs[] = {0.0f, -0.0f, 1e-45f, -1e-45f, 1e-38f, 2.44140625e-4f, 0.7f, 9.1f, 20.0f,
-                        FLT_MAX, -FLT_MAX, INFINITY, -INFINITY};
+    const float xs[] = {0.0f, -0.0f, 1e-45f, -1e-45f, 1e-38f, 2.44140625e-4f, 0.7f, 0.75f, 9.1f, 16.0f,
+                        -16.0f, 20.0f, FLT_MAX, -FLT_MAX, INFINITY, -INFINITY};
     unsigned i;
     for (i = 0; i < sizeof xs / sizeof xs[0]; ++i) printf("%a %a\n", (double)xs[i], (double)piezo_ctrl_tanhf(xs[i]));
     printf("nan %d\n", isnan(piezo_ctrl_tanhf(NAN)) ? 1 : 0);

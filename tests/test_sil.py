@@ -27,7 +27,7 @@ model, with
 
 * |delta_k| <= w_k u:  w = 1 for + - * / x^2 (correctly rounded); tanh: float build =
   the generated float32 tanh (codegen/cgen_f32.py TANHF_C), w = codegen.pil.TANH_F32_U
-  = 1.76, its error relative to the exact tanh measured over every float32 (the same
+  = 1.67, its error relative to the exact tanh measured over every float32 (the same
   run's TANH_F32_ULP = 1.07 ulp would give 2 x 1.07, as k ulp(y) <= 2k u |y|); double
   build = glibc tanh, 2 ulp, w = 4. ``_sil_support.ROUNDING`` is this table, one per
   precision;

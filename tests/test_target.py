@@ -398,8 +398,10 @@ def test_generated_tanhf_bit_identical_on_target(tmp_path, toolchain):
     bits = np.concatenate([
         rng.integers(0x39000000, 0x41800000, 12000),           # 2^-13 <= |x| < 16: the polynomial branches
         rng.integers(0, 0x7F800000, 3000),                      # any finite magnitude
-        np.array([0, 0x3F333333, 0x3F333334, 0x4111999A, 0x41119999, 0x39800000, 0x39800001,
-                  0x7F800000, 0x7FC00000, 0x00000001], dtype=np.int64)]).astype(np.uint32)
+        np.array([0, 0x3F3FFFFF, 0x3F400000, 0x417FFFFF, 0x41800000, 0x39800000, 0x39800001,
+                  0x41102CB3, 0x41102CB4,                      # where the exp range reaches 1
+                  0x7F7FFFFF, 0x7F800000, 0x7F800001, 0x7FC00000, 0x7FFFFFFF, 0x00000001],
+                 dtype=np.int64)]).astype(np.uint32)
     bits = np.concatenate([bits, bits | np.uint32(0x80000000)])  # and the negatives
     bits = np.concatenate([bits, np.zeros((-len(bits)) % 16, dtype=np.uint32)])
     x = bits.view(np.float32).reshape(-1, 16)
@@ -426,3 +428,93 @@ def test_generated_tanhf_bit_identical_on_target(tmp_path, toolchain):
     diff = np.flatnonzero(on_target != on_host)
     assert diff.size == 0, [(hex(int(x.view(np.uint32).ravel()[i])), hex(int(on_target[i])), hex(int(on_host[i])))
                             for i in diff[:5]]
+
+
+# ------------------------------------------------------------------ static longest path
+#
+# codegen/target_report.py static_bounds: the longest path of a call tree under the
+# trace's cycle models, over every branch at once. It must cover every traced call of
+# the same ELF, be attained on a function whose every path some input takes (the
+# tanh), and refuse what it cannot bound.
+
+
+def test_static_bound_is_attained_on_tanhf_and_covers_its_traces(tmp_path, toolchain):
+    from piezoctl.codegen import cgen_f32, target_report
+
+    (tmp_path / "tanh_wrap.c").write_text(TANH_WRAP_C.replace("@TANHF@", cgen_f32.TANHF_C))
+    (tmp_path / "tanh_main.c").write_text(TANH_MAIN_C)
+    objs = [target.compile_object(tmp_path / n, tmp_path / "obj", [tmp_path]) for n in ("tanh_wrap.c", "tanh_main.c")]
+    elf = target.link_firmware(objs, tmp_path / "fw" / "tanh.elf", [tmp_path])
+    # both signs of every branch: tiny, polynomial, rational/exp, saturated, specials
+    mags = [0.0, 1e-30, 2.0 ** -13, 1e-3, 0.1, 0.3, 0.55, 0.69, 0.71, 0.8, 1.3, 2.0, 3.7, 5.5, 8.0, 9.0,
+            9.2, 50.0, np.inf]
+    x = np.array(mags + [-m for m in mags] + [np.nan], dtype=np.float32)
+    x = np.concatenate([x, np.zeros((-len(x)) % 16, dtype=np.float32)]).reshape(-1, 16)
+    traced = target_report.traced_cycles(elf, target.encode_f32_lines(x), "tanh_under_test")
+    assert len(traced) == x.size
+    up, lo = target_report.static_bounds(elf, "tanh_under_test")
+    assert max(t["upper"] for t in traced) == up  # straight-line code with branches: attained
+    assert max(t["pipelined"] for t in traced) <= lo <= up
+
+
+def test_static_bound_covers_every_traced_controller_step(tmp_path, toolchain):
+    import piezoctl
+    from piezoctl.codegen import pil, target_report
+
+    cfg = piezoctl.load_config()
+    gen_c = pil.render_c(cfg, tmp_path / "gen")
+    _, elf = target_report._build(gen_c, tmp_path / "build", "-Os")
+    S = pil.setup(cfg)
+    traced = target_report.traced_cycles(elf, pil.replay_input(S, target_report.count_vectors(S)))
+    assert len(traced) == target_report.N_COUNT_VECTORS
+    up, lo = target_report.static_bounds(elf)
+    assert up >= max(t["upper"] for t in traced) and lo >= max(t["pipelined"] for t in traced)
+    assert lo <= up and up == target_report.static_wcet(elf)
+    assert lo == target_report.static_wcet(elf, pipelined=True)
+    # the bound charges each callee's own bound at its call: step >= kernel >= tanh
+    kernel = next(n for _, _, n in target._function_table(elf)[1] if n.startswith("piezo_ctrl_kernel_f32"))
+    assert up > target_report.static_wcet(elf, kernel) > 13 * target_report.static_wcet(elf, "piezo_ctrl_tanhf")
+    with pytest.raises(target_report.StaticBoundError, match="loop"):
+        target_report.static_bounds(elf, "piezo_ctrl_init_f32")  # copy loops over the parameters
+
+
+STATIC_C = r"""
+#include <stdio.h>
+float loop_sum(const float *x, int n);
+float via_pointer(float (*f)(float), float x);
+float plain(float x);
+
+float loop_sum(const float *x, int n)
+{
+    float s = 0.0f;
+    int i;
+    for (i = 0; i < n; ++i) s += x[i];
+    return s;
+}
+
+float via_pointer(float (*f)(float), float x) { return f(x) + 1.0f; }
+
+float plain(float x) { return x > 1.0f ? x * x : x + 2.0f; }
+
+int main(void)
+{
+    static volatile float v[4] = {1.0f, 2.0f, 3.0f, 4.0f};
+    float x[4] = {v[0], v[1], v[2], v[3]};
+    float (*volatile fp)(float) = plain;
+    printf("%d\n", (int)(loop_sum(x, (int)v[3]) + via_pointer(fp, x[0]) + plain(x[1])));
+    return 0;
+}
+"""
+
+
+def test_static_bound_refuses_loops_and_indirect_branches(tmp_path, toolchain):
+    from piezoctl.codegen import target_report
+
+    (tmp_path / "static.c").write_text(STATIC_C)
+    elf = target.link_firmware([tmp_path / "static.c"], tmp_path / "fw" / "static.elf", [tmp_path])
+    with pytest.raises(target_report.StaticBoundError, match="loop"):
+        target_report.static_bounds(elf, "loop_sum")
+    with pytest.raises(target_report.StaticBoundError, match="indirect"):
+        target_report.static_bounds(elf, "via_pointer")
+    up, lo = target_report.static_bounds(elf, "plain")  # branches only: bounded
+    assert 5 < lo <= up < 60

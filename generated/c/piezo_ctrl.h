@@ -54,9 +54,9 @@
  *   rule's code; an instance whose init failed refuses to step.
  *
  * Float32 tanh: the f32 build does not call tanhf. Its kernel calls
- * piezo_ctrl_tanhf, a static function of piezo_ctrl_f32.c (the odd rational
+ * piezo_ctrl_tanhf, a static function of piezo_ctrl_f32.c (the odd
  * polynomial / exp form documented there and in codegen/cgen_f32.py), whose
- * error against the exact tanh is at most 1.07 ulp (1.76 u, u = 2^-24
+ * error against the exact tanh is at most 1.07 ulp (1.67 u, u = 2^-24
  * relative), measured over every float32 (newlib's tanhf pulled in expm1f:
  * 808 B of flash and about a third of the cycles of a step on a Cortex-M4F).
  * The f64 build calls libm's tanh. So the controller objects need no library
@@ -78,16 +78,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:154; piezo_ctrl_f64.c:120
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:162; piezo_ctrl_f64.c:120
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:448; piezo_ctrl_f64.c:414
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:430; piezo_ctrl_f64.c:396
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:467; piezo_ctrl_f64.c:433
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:625-1033; piezo_ctrl_f64.c:591-999
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1069; piezo_ctrl_f64.c:1035
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1106; piezo_ctrl_f64.c:1072
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:501-577; piezo_ctrl_f64.c:467-543
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:456; piezo_ctrl_f64.c:414
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:438; piezo_ctrl_f64.c:396
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:475; piezo_ctrl_f64.c:433
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:633-1041; piezo_ctrl_f64.c:591-999
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1077; piezo_ctrl_f64.c:1035
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1114; piezo_ctrl_f64.c:1072
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:509-585; piezo_ctrl_f64.c:467-543
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H

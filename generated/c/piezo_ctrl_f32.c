@@ -26,37 +26,45 @@
 
 /* ================================================================ part 1: kernel */
 /* Float32 tanh of the kernel (codegen/cgen_f32.py TANHF_C): max error 1.07 ulp
- * (1.76 u = 2^-24 relative) against the exact tanh over every float32, measured
+ * (1.67 u = 2^-24 relative) against the exact tanh over every float32, measured
  * exhaustively (tests/test_codegen.py); odd, monotone, |result| <= 1; NaN -> NaN,
- * +-0 -> +-0, +-Inf -> +-1. */
+ * +-0 -> +-0, +-Inf -> +-1. The bit-pattern tests need a 32-bit unsigned int. */
+typedef char piezo_ctrl_tanhf_needs_32bit_unsigned[(sizeof(unsigned int) == sizeof(float)) ? 1 : -1];
 static float piezo_ctrl_tanhf(float x)
 {
+    union { float f; unsigned int u; } e;
     float a = fabsf(x), s, p, t;
     int k;
-    if (!(a > 2.44140625e-4f)) return x; /* |x| <= 2^-12, +-0, NaN */
-    if (a < 0.7f) {
+    e.f = a;
+    if (e.u - 0x3f400000u < 0x02400000u) { /* 0.75 <= |x| < 16 */
+        t = a * 2.8853900817779268f; /* 2/ln 2 */
+        k = (int)(t + 0.5f);         /* 2..46 */
+        t = (float)k;
+        s = (a + a) - t * 0.693145751953125f; /* ln 2 high part, exact product */
+        s = s - t * 1.428606765330187e-06f;   /* ln 2 low part */
+        p = 0.0013814615085721016f;
+        p = p * s + 0.008368711918592453f;
+        p = p * s + 0.04166838899254799f;
+        p = p * s + 0.1666652113199234f;
+        p = p * s + 0.4999999403953552f;
+        e.f = (s + (s * s) * p) + 1.0f; /* e^r */
+        e.u += (unsigned int)k << 23;   /* e^2a = 2^k e^r, exact */
+        t = 2.0f / (e.f + 1.0f);
+        return x < 0.0f ? t - 1.0f : 1.0f - t;
+    }
+    if (e.u < 0x3f400000u) {                  /* |x| < 0.75 */
+        if (e.u <= 0x39800000u) return x;     /* |x| <= 2^-12, +-0 */
         s = x * x;
-        p = -0.0051386053673923016f;
-        p = p * s + 0.020091909915208817f;
-        p = p * s + -0.0535588376224041f;
-        p = p * s + 0.1332911103963852f;
-        p = p * s + -0.3333319127559662f;
+        p = 0.0017369354609400034f;
+        p = p * s + -0.007657255046069622f;
+        p = p * s + 0.021452033892273903f;
+        p = p * s + -0.053892724215984344f;
+        p = p * s + 0.1333269476890564f;
+        p = p * s + -0.33333316445350647f;
         return x + x * (s * p);
     }
-    if (!(a < 9.1f)) return x < 0.0f ? -1.0f : 1.0f;
-    t = a * 2.8853900817779268f; /* 2/ln 2 */
-    k = (int)(t + 0.5f);         /* 2..26 */
-    t = (float)k;
-    s = (a + a) - t * 0.693145751953125f; /* ln 2 high part, exact product */
-    s = s - t * 1.428606765330187e-06f;   /* ln 2 low part */
-    p = 0.0013814615085721016f;
-    p = p * s + 0.008368711918592453f;
-    p = p * s + 0.04166838899254799f;
-    p = p * s + 0.1666652113199234f;
-    p = p * s + 0.4999999403953552f;
-    p = ((s + (s * s) * p) + 1.0f) * (float)(1u << k); /* e^2a */
-    t = 1.0f - 2.0f / (p + 1.0f);
-    return x < 0.0f ? -t : t;
+    if (e.u > 0x7f800000u) return x;          /* NaN */
+    return x < 0.0f ? -1.0f : 1.0f;           /* |x| >= 16, +-Inf */
 }
 
 /* How to prefix internal symbols */
