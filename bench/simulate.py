@@ -1,24 +1,33 @@
 """Benchmark: piezoctl's continuous-loop simulator against a plain SciPy baseline.
 
-    python bench/simulate.py [--duration S] [--quick]
+    python bench/simulate.py [--duration S] [--comp-duration S] [--no-comp]
 
-The loop compared is the "without compensator" loop (symbolic/closed_loop.py
-baseline_rhs): plant (18) + Duhem (1) + theta_p_hat adaptation (45), v = tau_pd
-(44). The compensated loop is not compared: it has a Filippov sliding surface
-(v'_nn = 0, docs/reproduction.md) that neither integrator resolves to a tolerance.
+Two loops, each run by piezoctl.simulate.simulate and by SciPy solve_ivp:
 
-The SciPy side (`scipy_rhs`, `scipy_jac`) is what a user without piezoctl would
-write from docs/equations.md: it does NOT import piezoctl (the one place besides
-symbolic/ where the equations are restated, to check them independently).
+* the "without compensator" loop (symbolic/closed_loop.py baseline_rhs): plant (18) +
+  Duhem (1) + theta_p_hat adaptation (45), v = tau_pd (44); the paper scenario, 0-20 s.
+* the compensated loop (closed_loop_ct, 36 states: observer, network, compensator,
+  adaptive laws) over [0, --comp-duration] = [0, 5] s by default. Its first Filippov
+  sliding episode (v'_nn = 0) starts at t = 6.228 s; plain SciPy BDF stops there
+  ("Required step size is less than spacing between numbers"), which the bench shows
+  once over the 20 s. Before it the loop is piecewise smooth (crossings of v'_nn = 0
+  and of the bounds only), which BDF steps over.
 
-Accuracy is matched, not assumed: each solver runs at a ladder of tolerances,
-each run is compared with an independent tight reference (SciPy Radau, rtol
-1e-11, cross-checked against piezoctl at rtol 1e-12), and the fastest run of each
-solver whose max |y - y_ref| on the 1-ms output grid is within the target is the
-one timed. The common target is the tightest level both solvers reach (the worse
-of their best errors, plus SLACK), but never below REF_MARGIN x the disagreement
-of the two tight runs: an error below the reference's own uncertainty cannot be
-certified. The ratio is printed from the same command.
+The SciPy side (`scipy_rhs`/`scipy_jac`, `comp_rhs`/`comp_rhs_jac`) is what a user
+without piezoctl would write from docs/equations.md: it does NOT import piezoctl (the
+one place besides symbolic/ where the equations are restated, to check them
+independently), with hand-written analytic Jacobians checked against central
+differences. LSODA was tried for the baseline loop and is far slower there (58 s at
+rtol 1e-6, error 3.6e-3: the projection chatter), so BDF is the SciPy baseline.
+
+Accuracy is matched, not assumed: each solver runs at a ladder of tolerances, each run
+is compared with an independent tight reference (SciPy Radau, cross-checked against
+piezoctl at its tightest tolerance), and the fastest run of each solver whose
+max |y - y_ref| on the 1-ms output grid is within the target is the one timed. The
+common target is the tightest level both solvers reach (the worse of their best
+errors, plus SLACK), but never below REF_MARGIN x the disagreement of the two tight
+runs: an error below the reference's own uncertainty cannot be certified. The matched
+pair is re-timed, best of REPEAT (the host is shared). The ratio is printed.
 """
 import argparse
 import os
@@ -37,9 +46,10 @@ SLACK = 1.25
 REPEAT = 3
 #: output grid of piezoctl's continuous loop (simulate.OUTPUT_DT)
 OUTPUT_DT = 1e-3
-#: tolerance ladders (rtol; atol = rtol/100, as the default config's 1e-8/1e-10)
-PIEZO_RTOLS = (1e-6, 1e-7, 1e-8, 1e-9, 1e-10, 1e-11)
+#: tolerance ladders (rtol; atol = rtol/100, as piezoctl's per-loop defaults)
+PIEZO_RTOLS = (1e-8, 1e-9, 1e-10, 1e-11, 1e-12)
 SCIPY_RTOLS = (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
+COMP_PIEZO_RTOLS = (1e-10, 1e-11, 1e-12)
 
 
 # ----------------------------------------------------------------------------- SciPy baseline
@@ -135,12 +145,196 @@ def run_scipy(P, duration, rtol, atol, method="BDF"):
     return sol.t, sol.y[0], wall, sol.nfev, sol.njev
 
 
+# ----------------------------------------------------------------------------- compensated loop (NumPy)
+def compensated_params():
+    """Section 4 numbers and the nfp choices, copied from piezoctl/default.toml (no import)."""
+    P = default_params()
+    P.update(k_b=100.0, eta=0.1, gamma=0.1, K_pr=10.0, L1=100.0, L2=1.0, Gamma=10.0, k_p1=0.01,
+             n_sigmoid=10, n_jump=5, jump_shape=1.0, seed=0, sigmoid_weight_scale=0.1,
+             mu_min=2.0 / 10.0, mu_max=1.0, K_min=3.0, K_max=40.0, tau_p0=0.0)
+    # fixed first-layer sigmoid weights: (4 inputs + bias) x n_sigmoid, N(0, scale^2), seeded
+    P["V2"] = P["sigmoid_weight_scale"] * np.random.default_rng(P["seed"]).standard_normal((5, P["n_sigmoid"]))
+    P["n"] = 8 + P["n_sigmoid"] + 3 * P["n_jump"] + 3
+    P["z0"] = np.r_[0.0, 0.0, 0.0, 0.0, 0.0, P["th0"], np.zeros(P["n_sigmoid"] + 3 * P["n_jump"]),
+                    1.0 / 3.0, 20.0, 0.0]
+    return P
+
+
+def _proj(x, rho, d_rho, lo, hi):
+    """Standard projection (45): zero the rate where it points out at a bound."""
+    free = ~(((x >= hi) & (rho > 0)) | ((x <= lo) & (rho < 0)))
+    return np.where(free, rho, 0.0), (free[..., None] * d_rho) if d_rho is not None else None
+
+
+def _jump_block(x, d_x, P):
+    """phi_0 = step(x), phi_k = tanh(a max(x, 0)/2)^k (Section 4), with gradients."""
+    a = P["jump_shape"]
+    t = np.tanh(a * max(x, 0.0) / 2)
+    dt = (a / 2) * (1 - t * t) * (x > 0) * d_x
+    units, grads = [1.0 if x >= 0 else 0.0], [np.zeros_like(d_x)]
+    for k in range(1, P["n_jump"]):
+        units.append(t ** k)
+        grads.append(k * t ** (k - 1) * dt)
+    return units, grads
+
+
+def comp_rhs_jac(t, z, P, jac=True):
+    """The compensated loop (18), (1), (19)-(22), (26)-(27), (33)-(35), (37), (39), (41)-(45)
+    as docs/equations.md implements them, and its analytic Jacobian (gradient rows)."""
+    n, I = P["n"], np.eye(P["n"])
+    nW = P["n_sigmoid"] + 3 * P["n_jump"]
+    iW = slice(8, 8 + nW)
+    i_mu, i_K, i_v = 8 + nW, 9 + nW, 10 + nW
+    y, yd, tau, yh, th, TH, W = z[0], z[1], z[2], z[3], z[4], z[5:8], z[iW]
+    mu, Ka, v = z[i_mu], z[i_K], z[i_v]
+    r0, r1, r2, r3 = reference(t, P)
+    lam = P["lam"]
+    ydd = (P["k"] * P["c"] * tau - P["b"] * yd - P["k"] * y) / P["m"]                 # (18)
+    d_ydd = (P["k"] * P["c"] * I[2] - P["b"] * I[1] - P["k"] * I[0]) / P["m"]
+    e, ed = r0 - y, r1 - yd                                                             # (19)
+    d_e, d_ed = -I[0], -I[1]
+    r = ed + lam * e                                                                    # (20)
+    d_r = d_ed + lam * d_e
+    Y = np.array([r2 + lam * ed, r1 + lam * e, y])                                      # (22) corrected
+    d_Y = np.array([lam * d_ed, lam * d_e, I[0]])
+    rho = P["beta"] * Y * r                                                             # (45)
+    thd, d_thd = _proj(TH, rho, P["beta"] * (d_Y * r + np.outer(Y, d_r)), P["th_min"], P["th_max"])
+    e_TH = I[5:8]
+    tau_pd = P["k_pd"] * r + Y @ TH                                                     # (44)
+    d_tau_pd = P["k_pd"] * d_r + TH @ d_Y + Y @ e_TH
+    tau_pe = tau_pd - th                                                                # (37)
+    d_tau_pe = d_tau_pd - I[4]
+    edd = r2 - ydd
+    d_edd = -d_ydd
+    rd = edd + lam * ed
+    d_rd = d_edd + lam * d_ed
+    Yd = np.array([r3 + lam * edd, r2 + lam * ed, yd])
+    d_Yd = np.array([lam * d_edd, lam * d_ed, I[1]])
+    tpd_dot = P["k_pd"] * rd + Yd @ TH + Y @ thd                                        # product rule on (44)
+    d_tpd_dot = P["k_pd"] * d_rd + TH @ d_Yd + Yd @ e_TH + thd @ d_Y + Y @ d_thd
+    kb = P["k_b"]
+    vnn = mu * (kb * tau_pe + tpd_dot + r)                  # (39) without the network: h's 4th entry
+    d_vnn = (kb * tau_pe + tpd_dot + r) * I[i_mu] + mu * (kb * d_tau_pe + d_tpd_dot + d_r)
+    h = np.array([tau_pd, P["tau_p0"], v, vnn])                                         # (26)
+    d_h = np.array([d_tau_pd, np.zeros(n), I[i_v], d_vnn])
+    V2 = P["V2"]
+    u = V2[:4].T @ h + V2[4]
+    th_u = np.tanh(u / 2)
+    sig = (1 + th_u) / 2                                                                # sigmoid units
+    d_sig = ((1 - th_u ** 2) / 4)[:, None] * (V2[:4].T @ d_h)
+    Th, d_Th = list(sig), list(d_sig)
+    for x, d_x in ((vnn, d_vnn), (v - P["v_s"], I[i_v]), (v + P["v_s"], I[i_v])):       # (27) jump units
+        un, gr = _jump_block(x, d_x, P)
+        Th += un
+        d_Th += gr
+    Th, d_Th = np.array(Th), np.array(d_Th)
+    F2 = W @ Th                                                                          # (27)
+    d_F2 = Th @ I[iW] + W @ d_Th
+    S = tpd_dot + F2 + r
+    d_S = d_tpd_dot + d_F2 + d_r
+    vdot = mu * (kb * tau_pe + S)                                                        # (39)
+    d_vdot = (kb * tau_pe + S) * I[i_mu] + mu * (kb * d_tau_pe + d_S)
+    band = abs(v) <= P["v_s"]
+    fv = P["a"] * np.clip(v, -P["v_s"], P["v_s"])                                        # (10)
+    d_fv = P["a"] * (abs(v) < P["v_s"]) * I[i_v]
+    g = P["b_bar"] if band else 0.0                                                      # (11)
+    taud = P["alpha"] * abs(vdot) * (fv - tau) + vdot * g                                # (1)
+    d_taud = (P["alpha"] * np.sign(vdot) * (fv - tau) + g) * d_vdot + P["alpha"] * abs(vdot) * (d_fv - I[2])
+    e1 = y - yh                                                                          # (33)
+    d_e1 = I[0] - I[3]
+    yh_dot = yd + P["L1"] * e1                                                           # (34)
+    d_yh_dot = I[1] + P["L1"] * d_e1
+    th_dot = Ka * vdot - F2 + P["L2"] * e1 - P["K_pr"] * th                              # (35)
+    d_th_dot = vdot * I[i_K] + Ka * d_vdot - d_F2 + P["L2"] * d_e1 - P["K_pr"] * I[4]
+    Gm, kp1 = P["Gamma"], P["k_p1"]
+    W_dot = Gm * (Th * tau_pe - kp1 * abs(tau_pe) * W)                                   # (41), e-modification
+    d_W_dot = Gm * (d_Th * tau_pe + np.outer(Th, d_tau_pe) - kp1 * np.sign(tau_pe) * np.outer(W, d_tau_pe)
+                    - kp1 * abs(tau_pe) * I[iW])
+    rho_mu = P["eta"] * tau_pe * S                                                       # (42)
+    mu_dot, d_mu_dot = _proj(mu, rho_mu, P["eta"] * (S * d_tau_pe + tau_pe * d_S), P["mu_min"], P["mu_max"])
+    rho_K = P["gamma"] * mu * tau_pe * S                                                 # (43)
+    K_dot, d_K_dot = _proj(Ka, rho_K, P["gamma"] * (tau_pe * S * I[i_mu] + mu * S * d_tau_pe + mu * tau_pe * d_S),
+                           P["K_min"], P["K_max"])
+    f = np.r_[yd, ydd, taud, yh_dot, th_dot, thd, W_dot, mu_dot, K_dot, vdot]
+    if not jac:
+        return f
+    return f, np.vstack([I[1], d_ydd, d_taud, d_yh_dot, d_th_dot, d_thd, d_W_dot, d_mu_dot, d_K_dot, d_vdot])
+
+
+def check_comp_jacobian(P, n=20, seed=0):
+    """Max relative error of the compensated loop's Jacobian against central differences."""
+    rng = np.random.default_rng(seed)
+    worst = 0.0
+    for _ in range(n):
+        t = rng.uniform(0, 20)
+        z = P["z0"] + rng.normal(0, 0.5, P["n"])
+        z[5:8] = P["th_min"] + rng.uniform(0.1, 0.9, 3) * (P["th_max"] - P["th_min"])
+        z[P["n"] - 3] = rng.uniform(0.3, 0.9)
+        z[P["n"] - 2] = rng.uniform(5, 30)
+        f, J = comp_rhs_jac(t, z, P)
+        hs = 1e-7 * np.maximum(1.0, np.abs(z))
+        Jfd = np.column_stack([(comp_rhs_jac(t, z + hs[j] * np.eye(P["n"])[j], P, False)
+                                - comp_rhs_jac(t, z - hs[j] * np.eye(P["n"])[j], P, False)) / (2 * hs[j])
+                               for j in range(P["n"])])
+        worst = max(worst, np.max(np.abs(J - Jfd)) / max(1.0, np.max(np.abs(J))))
+    return worst
+
+
+def comp_rhs(t, z, P):
+    """The same right-hand side without the gradients (what solve_ivp calls between Jacobians)."""
+    nW = P["n_sigmoid"] + 3 * P["n_jump"]
+    y, yd, tau, yh, th, TH, W = z[0], z[1], z[2], z[3], z[4], z[5:8], z[8:8 + nW]
+    mu, Ka, v = z[8 + nW], z[9 + nW], z[10 + nW]
+    r0, r1, r2, r3 = reference(t, P)
+    lam, kb = P["lam"], P["k_b"]
+    ydd = (P["k"] * P["c"] * tau - P["b"] * yd - P["k"] * y) / P["m"]
+    e, ed = r0 - y, r1 - yd
+    r = ed + lam * e
+    Y = np.array([r2 + lam * ed, r1 + lam * e, y])
+    thd = _proj(TH, P["beta"] * Y * r, None, P["th_min"], P["th_max"])[0]
+    tau_pe = P["k_pd"] * r + Y @ TH - th
+    edd = r2 - ydd
+    Yd = np.array([r3 + lam * edd, r2 + lam * ed, yd])
+    tpd_dot = P["k_pd"] * (edd + lam * ed) + Yd @ TH + Y @ thd
+    vnn = mu * (kb * tau_pe + tpd_dot + r)
+    h = np.array([tau_pe + th, P["tau_p0"], v, vnn])
+    Th = [(1 + np.tanh((P["V2"][:4].T @ h + P["V2"][4]) / 2)) / 2]
+    a = P["jump_shape"]
+    for x in (vnn, v - P["v_s"], v + P["v_s"]):
+        tt = np.tanh(a * max(x, 0.0) / 2)
+        Th.append(np.r_[1.0 if x >= 0 else 0.0, tt ** np.arange(1, P["n_jump"])])
+    Th = np.concatenate(Th)
+    F2 = W @ Th
+    S = tpd_dot + F2 + r
+    vdot = mu * (kb * tau_pe + S)
+    g = P["b_bar"] if abs(v) <= P["v_s"] else 0.0
+    taud = P["alpha"] * abs(vdot) * (P["a"] * np.clip(v, -P["v_s"], P["v_s"]) - tau) + vdot * g
+    e1 = y - yh
+    W_dot = P["Gamma"] * (Th * tau_pe - P["k_p1"] * abs(tau_pe) * W)
+    mu_dot = _proj(mu, P["eta"] * tau_pe * S, None, P["mu_min"], P["mu_max"])[0]
+    K_dot = _proj(Ka, P["gamma"] * mu * tau_pe * S, None, P["K_min"], P["K_max"])[0]
+    return np.r_[yd, ydd, taud, yd + P["L1"] * e1, Ka * vdot - F2 + P["L2"] * e1 - P["K_pr"] * th, thd, W_dot,
+                 mu_dot, K_dot, vdot]
+
+
+def run_scipy_comp(P, duration, rtol, atol, method="BDF"):
+    """(t, y, wall, nfev, njev) of the compensated loop on the 1-ms output grid."""
+    t_eval = OUTPUT_DT * np.arange(int(round(duration / OUTPUT_DT)) + 1)
+    w = time.perf_counter()
+    sol = solve_ivp(comp_rhs, (0.0, duration), P["z0"], method=method, t_eval=t_eval, rtol=rtol, atol=atol,
+                    jac=lambda t, z, P: comp_rhs_jac(t, z, P)[1], args=(P,))
+    wall = time.perf_counter() - w
+    if not sol.success:
+        raise RuntimeError(f"solve_ivp {method} rtol={rtol:g}: {sol.message} (t = {sol.t[-1]:.3f} s)")
+    return sol.t, sol.y[0], wall, sol.nfev, sol.njev
+
+
 # ----------------------------------------------------------------------------- piezoctl side
-def run_piezoctl(cfg, M, duration, rtol, atol):
+def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False):
     """(t, y, wall, nsteps): the timed call is piezoctl.simulate.simulate (model built once)."""
     from piezoctl.simulate import simulate
     w = time.perf_counter()
-    r = simulate(cfg, compensated=False, duration=duration, progress=None, rtol=rtol, atol=atol, model=M)
+    r = simulate(cfg, compensated=compensated, duration=duration, progress=None, rtol=rtol, atol=atol, model=M)
     wall = time.perf_counter() - w
     if r.diverged or r.solver_failed:
         raise RuntimeError(f"piezoctl rtol={rtol:g}: diverged={r.diverged} {r.solver_message}")
@@ -174,51 +368,87 @@ def _ladder(name, rtols, run, t_ref, y_ref):
     return rows
 
 
+def _compare(name, pz, sp, unc, rerun_pz, rerun_sp, duration):
+    """Pick the matched-accuracy pair, re-time it (best of REPEAT), print the verdicts."""
+    target = max(REF_MARGIN * unc, SLACK * max(min(r["err"] for r in pz), min(r["err"] for r in sp)))
+    p, s = _pick(pz, target), _pick(sp, target)
+    p["wall"] = min([p["wall"]] + [rerun_pz(p["rtol"])[2] for _ in range(REPEAT - 1)])
+    s["wall"] = min([s["wall"]] + [rerun_sp(s["rtol"])[2] for _ in range(REPEAT - 1)])
+    print(f"\n[{name}] matched accuracy (max|y - y_ref| <= {target:.1e}): piezoctl rtol {p['rtol']:.0e} "
+          f"(err {p['err']:.2e}, best of {REPEAT} {p['wall']:.2f} s) vs scipy BDF rtol {s['rtol']:.0e} "
+          f"(err {s['err']:.2e}, best of {REPEAT} {s['wall']:.2f} s)")
+    print(f"[{name}] max |y_piezoctl - y_scipy| = {np.max(np.abs(p['y'] - s['y'])):.2e}")
+    ratio = s["wall"] / p["wall"]
+    print(f"[{name}] wall-time ratio scipy/piezoctl = {ratio:.1f}x   goal >= 20x: {'MET' if ratio >= 20 else 'NOT MET'}")
+    print(f"[{name}] piezoctl {duration:g}-s run wall {p['wall']:.2f} s")
+    return ratio
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--duration", type=float, default=20.0, help="baseline loop scenario length (s)")
+    ap.add_argument("--comp-duration", type=float, default=5.0, help="compensated loop window (s)")
+    ap.add_argument("--no-comp", action="store_true", help="skip the compensated loop")
     a = ap.parse_args(argv)
     import piezoctl  # only for the piezoctl side; the SciPy functions above do not use it
+    from piezoctl.simulate import ct_tolerances
     cfg = piezoctl.load_config()
     M = piezoctl.build_model(cfg)
     P = default_params()
-    print(f"host: {os.cpu_count()} cores, {os.uname().machine}; scenario: baseline loop, {a.duration:g} s")
+    print(f"host: {os.cpu_count()} cores, {os.uname().machine}, load average {os.getloadavg()[0]:.2f}")
+
+    # ---- baseline loop
+    print(f"\n== baseline loop, 0-{a.duration:g} s ==")
     print(f"scipy analytic Jacobian vs central differences: max rel err {check_jacobian(P):.1e}")
-
     t_ref, y_ref, w_ref, _, _ = run_scipy(P, a.duration, 1e-11, 1e-13, "Radau")
-    t2, y2, w2, _ = run_piezoctl(cfg, M, a.duration, 1e-12, 1e-14)
+    t2, y2, w2, _ = run_piezoctl(cfg, M, a.duration, 1e-13, 1e-15)
     unc = _err(t2, y2, t_ref, y_ref)
-    print(f"reference: scipy Radau rtol 1e-11 atol 1e-13 ({w_ref:.1f} s); vs piezoctl rtol 1e-12 "
+    print(f"reference: scipy Radau rtol 1e-11 atol 1e-13 ({w_ref:.1f} s); vs piezoctl rtol 1e-13 "
           f"({w2:.2f} s): max|dy| = {unc:.2e}")
-
     pz = _ladder("piezoctl", PIEZO_RTOLS, lambda r: _pz(cfg, M, a.duration, r), t_ref, y_ref)
     sp = _ladder("scipy BDF", SCIPY_RTOLS, lambda r: _sp(P, a.duration, r), t_ref, y_ref)
+    _compare("baseline", pz, sp, unc, lambda r: _pz(cfg, M, a.duration, r), lambda r: _sp(P, a.duration, r),
+             a.duration)
+    r_d, a_d = ct_tolerances(cfg, False)
+    t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d)
+    print(f"[baseline] piezoctl at its default (rtol {r_d:.0e} atol {a_d:.0e}): max|y-y_ref| = "
+          f"{_err(t_d, y_d, t_ref, y_ref):.2e}, {w_d:.2f} s, {n_d} cvodes steps")
+    if a.no_comp:
+        return 0
 
-    target = max(REF_MARGIN * unc, SLACK * max(min(r["err"] for r in pz), min(r["err"] for r in sp)))
-    p, s = _pick(pz, target), _pick(sp, target)
-    # the host is shared (load ~3 on 2 cores): the matched pair is re-timed, best of REPEAT
-    p["wall"] = min([p["wall"]] + [_pz(cfg, M, a.duration, p["rtol"])[2] for _ in range(REPEAT - 1)])
-    s["wall"] = min([s["wall"]] + [_sp(P, a.duration, s["rtol"])[2] for _ in range(REPEAT - 1)])
-    print(f"\nmatched accuracy (max|y - y_ref| <= {target:.1e}): piezoctl rtol {p['rtol']:.0e} "
-          f"(err {p['err']:.2e}, {p['wall']:.2f} s) vs scipy BDF rtol {s['rtol']:.0e} "
-          f"(err {s['err']:.2e}, {s['wall']:.2f} s)")
-    print(f"max |y_piezoctl - y_scipy| = {np.max(np.abs(p['y'] - s['y'])):.2e}")
-    ratio = s["wall"] / p["wall"]
-    print(f"wall-time ratio scipy/piezoctl = {ratio:.1f}x   goal >= 20x: {'MET' if ratio >= 20 else 'NOT MET'}")
-    print(f"piezoctl {a.duration:g}-s scenario wall {p['wall']:.2f} s   goal < 5 s: "
-          f"{'MET' if p['wall'] < 5 else 'NOT MET'}")
-    d = pz[[r["rtol"] for r in pz].index(1e-8)]["err"] if any(r["rtol"] == 1e-8 for r in pz) else float("nan")
-    print(f"piezoctl at the default tolerance (rtol 1e-8): max|y-y_ref| = {d:.2e}")
+    # ---- compensated loop
+    T = a.comp_duration
+    Q = compensated_params()
+    print(f"\n== compensated loop, 0-{T:g} s ==")
+    print(f"scipy analytic Jacobian vs central differences: max rel err {check_comp_jacobian(Q):.1e}")
+    t_ref, y_ref, w_ref, _, _ = run_scipy_comp(Q, T, 1e-10, 1e-12, "Radau")
+    t2, y2, w2, _ = run_piezoctl(cfg, M, T, 1e-13, 1e-15, compensated=True)
+    unc = _err(t2, y2, t_ref, y_ref)
+    print(f"reference: scipy Radau rtol 1e-10 atol 1e-12 ({w_ref:.1f} s); vs piezoctl rtol 1e-13 "
+          f"({w2:.2f} s): max|dy| = {unc:.2e}")
+    pz = _ladder("piezoctl", COMP_PIEZO_RTOLS, lambda r: _pz(cfg, M, T, r, True), t_ref, y_ref)
+    sp = _ladder("scipy BDF", SCIPY_RTOLS, lambda r: _sp(Q, T, r, True), t_ref, y_ref)
+    _compare("compensated", pz, sp, unc, lambda r: _pz(cfg, M, T, r, True), lambda r: _sp(Q, T, r, True), T)
+    r_d, a_d = ct_tolerances(cfg, True)
+    t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d, compensated=True)
+    print(f"[compensated] piezoctl over the full 0-{a.duration:g} s at its default (rtol {r_d:.0e}): "
+          f"{w_d:.2f} s, {n_d} cvodes steps")
+    try:
+        run_scipy_comp(Q, a.duration, 1e-9, 1e-11)
+        print(f"[compensated] scipy BDF rtol 1e-9 over 0-{a.duration:g} s: completed")
+    except RuntimeError as e:
+        print(f"[compensated] scipy BDF rtol 1e-9 over 0-{a.duration:g} s: {e}")
     return 0
 
 
-def _pz(cfg, M, duration, rtol):
-    t, y, w, n = run_piezoctl(cfg, M, duration, rtol, rtol / 100)
+def _pz(cfg, M, duration, rtol, compensated=False):
+    t, y, w, n = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated)
     return t, y, w, f"cvodes steps {n}"
 
 
-def _sp(P, duration, rtol):
-    t, y, w, nf, nj = run_scipy(P, duration, rtol, rtol / 100)
+def _sp(P, duration, rtol, compensated=False):
+    run = run_scipy_comp if compensated else run_scipy
+    t, y, w, nf, nj = run(P, duration, rtol, rtol / 100)
     return t, y, w, f"nfev {nf} njev {nj}"
 
 

@@ -6,11 +6,15 @@ continuous (default)
     ``closed_loop_ct`` (compensated) or ``baseline_ct`` ("without compensator":
     the same adaptive controller (44)-(45) with v = tau_pd, no observer, no
     network), integrated by CVODES (BDF, Newton with the exact CasADi Jacobian)
-    over output intervals; 1-ms intervals where CVODES stalls on the Filippov
-    sliding surface v'_nn = 0 are redone by linearly implicit Euler (_CtStepper).  It is the paper's loop and does not depend on Ts,
-    which is why it is the default: the paper's figures come from a
-    continuous-time design.  The loop is stiff (eigenvalues to ~-1.7e6 rad/s
-    next to ~0.1 rad/s), hence an implicit method with an exact Jacobian.
+    on a hybrid formulation (_CtSolver): the jump unit's switching surface
+    v'_nn = 0 is handled as a Filippov system (one-sided fields, a sliding
+    mode, located switching events) and the projection bounds as located
+    events that project the state onto the box. Tolerances per loop
+    (CT_TOLERANCES), chosen so that tighter ones change y by < 1e-6.
+    It is the paper's loop and does not depend on Ts, which is why it is the
+    default: the paper's figures come from a continuous-time design. The loop
+    is stiff (eigenvalues to ~-1.7e6 rad/s next to ~0.1 rad/s), hence an
+    implicit method with an exact Jacobian.
 
 sampled
     ``controller_step`` (the firmware) at ``target.sample_period`` with
@@ -37,6 +41,7 @@ import casadi as ca
 import numpy as np
 
 import piezoctl
+from piezoctl.symbolic.projection import clip
 
 #: |y| beyond this many reference amplitudes is divergence (the stroke is ~A, so
 #: 100 A is far outside anything a bounded loop produces, yet still finite).
@@ -44,19 +49,43 @@ DIVERGENCE_Y_FACTOR = 100.0
 #: output sample spacing of the continuous loop (s); 1 ms resolves the 0.1 Hz
 #: reference (and its error) at 10^4 points per period.
 OUTPUT_DT = 1e-3
-#: CVODES step budget per 1-ms output interval. A smooth interval needs < 100
-#: steps (measured: <= 1231 per 0.1 s); a Filippov chatter stall near v'_nn = 0
-#: takes ~1e9 steps/s (docs/reproduction.md), so the budget detects it cheaply.
-STALL_STEPS = 1000
-#: the baseline's per-interval budget (see _simulate_ct)
-BASELINE_STALL_STEPS = 100_000
-#: budget of the single-interval retries (a restarted smooth interval needs < 100)
-RETRY_STEPS = 300
-#: consecutive good single intervals after which whole chunks are tried again
-FINE_OK = 100
-#: longest run of LIE intervals between two CVODES retries inside a stall
-MAX_BACKOFF = 32
-#: step of the linearly implicit Euler fallback over a stalled interval (s)
+#: per-loop CVODES tolerances (rtol, atol): the loosest at which 10x and 100x tighter
+#: tolerances change y(t) by < 1e-6 in max norm over the 20 s scenario, measured
+#: (docs/reproduction.md, "Convergence"); test_simulate checks the factor-10 step
+CT_TOLERANCES = {"compensated": (1e-11, 1e-13), "baseline": (1e-12, 1e-14)}
+#: CVODES step budget per output of a segment (one output interval or less). Measured at
+#: CT_TOLERANCES, each 1-ms interval integrated alone from a restart: at most 1605 steps
+#: (compensated, t = 2.498 s, a fast transient where v moves by ~0.6) and 1864 (baseline,
+#: t = 7.499 s); the budget is 5x that. A segment that exhausts it is halved.
+CT_MAX_STEPS = 10_000
+#: the budget per output of a multi-interval call: a call that runs past an event
+#: integrates the one-sided extension, which can be stiff far beyond the surface; it
+#: gives up early and the interval with the event is redone alone (2x the measured max)
+CHUNK_MAX_STEPS = 4_000
+#: CVODES nonlin_conv_coeff (its default, 0.1): the Newton iteration stops when its
+#: correction is below this fraction of the local error test. Measured, not adopted:
+#: 1e-3 makes the baseline 100x more accurate at rtol 1e-10 (2.3e-7 instead of 1.7e-5
+#: against the reference) at the same cost; CT_TOLERANCES are measured at 0.1
+NEWTON_COEFF = 0.1
+#: output intervals of the first CVODES call after an event; each clean call doubles
+#: the length up to the chunk (an event discards the rest of a call)
+SHORT_CHUNK = 8
+#: margin of the one-sided fields on s = v'_nn (V/s): s is evaluated with a rounding
+#: error ~ 1e-16 x |k_b*tau_pe| ~ 1e-13 at the paper's numbers, so a state shifted onto
+#: sigma*s = JUMP_EPS is on side sigma with four orders to spare; the shift in tau_hat
+#: is JUMP_EPS/(mu_hat*k_b) <= 5e-11 and its first-order effect is corrected.
+JUMP_EPS = 1e-9
+#: rate (1/s) at which the sliding field pulls s back to 0 (Baumgarte stabilization of
+#: the constraint s = 0; on the surface the term vanishes): e^-10 per output interval
+SLIDE_KAPPA = 10.0 / OUTPUT_DT
+#: switching events are located to this bracket width in time (s)
+EVENT_T_TOL = 1e-12
+#: output points per CVODES call while detecting and refining an event bracket
+LOC_GRID = 32
+MAX_EVENTS_PER_INTERVAL = 50
+#: halvings of an output interval where CVODES fails (1 ms / 2^24 = 6e-11 s)
+MAX_SPLIT_DEPTH = 24
+#: step of the projected linearly implicit Euler fallback (s)
 SLIDE_H = 1e-5
 
 CT_SIGNALS = ("tau_pd", "tau_pd_dot", "v_dot", "F2_hat", "e_p", "r_p", "tau_pe", "e_2", "e_1", "S")
@@ -130,12 +159,14 @@ def _ref_fun(M):
 
 
 def _adaptive_bounds(M, labels):
-    """Projection bounds of each adaptive state present in *labels* (W_hat has none)."""
-    b = M.cfg["bounds"]
-    out = {f"theta_p_hat[{i}]": (b["theta_p_min"][i], b["theta_p_max"][i]) for i in range(3)}
+    """Projection bounds of each adaptive state present in *labels*, read from the model's
+    p_ctrl (what the controller projects onto; W_hat has no box)."""
+    C = M.layouts["p_ctrl"].unpack(M.p_ctrl)
+    lo, hi = np.atleast_1d(C["theta_p_min"]), np.atleast_1d(C["theta_p_max"])
+    out = {f"theta_p_hat[{i}]": (float(lo[i]), float(hi[i])) for i in range(len(lo))}
     if "mu_hat" in labels:
-        out["mu_hat"] = (b["a_min"] / b["a_max"], 1.0)
-        out["K_a_hat"] = (b["K_a_hat_min"], b["K_a_hat_max"])
+        out["mu_hat"] = (float(C["mu_min"]), float(C["mu_max"]))
+        out["K_a_hat"] = (float(C["K_a_hat_min"]), float(C["K_a_hat_max"]))
     return out
 
 
@@ -169,141 +200,419 @@ def _eval_signals(sigf, names, t, X):
     return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
-class _CtStepper:
-    """CVODES over output intervals with a linearly implicit Euler fallback for stalls.
+def _switching_function(M, x, t, labels):
+    """s(x, t) = v'_nn, the k = 0 jump unit's switching variable, from the model's own
+    blocks (closed_loop_ct_signals, then the compensator with F_2_hat = 0), and the state
+    component it is affine in (tau_hat: ds/dtau_hat = -mu_hat*k_b, a function of mu_hat only)."""
+    F = M.functions
+    t_, ref = _ref_fun(M)
+    ref = ca.substitute(ref, t_, t)
+    sig = F["closed_loop_ct_signals"](x, ref, M.p_ctrl, M.p_plant)
+    out = dict(zip(F["closed_loop_ct_signals"].name_out(), sig))
+    k_b = float(M.layouts["p_ctrl"].unpack(M.p_ctrl)["k_b"])
+    i_mu, i_th = labels.index("mu_hat"), labels.index("tau_hat")
+    s = F["compensator"](x[i_mu], k_b, out["tau_pd"], x[i_th], out["tau_pd_dot"], 0, out["r_p"])[0]
+    ds = ca.jacobian(s, x[i_th])
+    if ca.depends_on(ds, x[i_th]):
+        raise RuntimeError("v'_nn is not affine in tau_hat: the one-sided fields need another shift")
+    return s, ds, i_th
 
-    The compensated loop is a Filippov system (the k = 0 jump unit is a step in
-    v'_nn): near a direction reversal CVODES chatters across v'_nn = 0 with
-    steps of ~1e-9 s and never reaches the next output. An interval whose
-    CVODES call exhausts ``STALL_STEPS`` is redone by fixed-step linearly
-    implicit Euler, x+ = x + (I - hJ)^-1 h f(x): A-stable on the 1e6 rad/s
-    modes, always defined across the discontinuity (it chatters at the step
-    scale, an O(h) time-stepping approximation of the Filippov solution).
+
+class _CtSolver:
+    """CVODES on a hybrid (Filippov) formulation of the continuous loop, with events.
+
+    The compensated loop's right-hand side f jumps where s = v'_nn changes sign (the
+    k = 0 jump unit, a unit step in s), and every projected rate (theta_p_hat, mu_hat,
+    K_a_hat) jumps to 0 where its state reaches a bound with the rate pointing out.
+    Integrated as it is, CVODES chatters across s = 0 with ~1e-9 s steps wherever the
+    solution slides along it, and steps over the bounds. Instead:
+
+    * free mode, side sigma = +-1: the smooth one-sided field f_sigma, equal to f
+      wherever sigma*s >= JUMP_EPS and, beyond, the first-order extension of branch
+      sigma (f at the state moved in tau_hat onto sigma*s = JUMP_EPS, corrected by the
+      tau_hat column of the Jacobian). CVODES never steps over the jump.
+    * sliding mode: Filippov's convex combination f_- + lambda*(f_+ - f_-), lambda
+      from ds/dt = 0 (a_+- = ds/dt along f_+-; Baumgarte term -SLIDE_KAPPA*s).
+    * events are detected on the output grid (or a segment's LOC_GRID points) and
+      located by re-integrating ever smaller brackets, LOC_GRID points per CVODES call,
+      to EVENT_T_TOL: in free mode sigma*s < 0, a crossing (sliding if the far side's
+      field points back, sigma*a_-sigma > 0, else the side changes); in sliding
+      min(a_-, -a_+) < 0, an exit to the side whose field turned away; in both a
+      projected state outside its box, where the state is projected onto the box
+      (symbolic.projection.clip, bounds from p_ctrl) and CVODES restarts from it.
+      No output, and no state CVODES continues from, lies outside the box.
+    * fallback: an output interval CVODES cannot finish (CT_MAX_STEPS per output, after
+      MAX_SPLIT_DEPTH halvings; not needed in the default scenario) is done by projected
+      linearly implicit Euler on f itself, and reported.
+
+    Time is scaled per call, x' = dt*f(t_off + tau*dt, x) on tau in [0, n], so one dae
+    Function per mode serves every grid and sub-interval. The baseline has no jump: it
+    is free mode with the projection events only.
     """
 
-    def __init__(self, x, t, ode, rtol, atol, n_chunk, slide_h=SLIDE_H, stall_steps=STALL_STEPS):
-        t_off = ca.SX.sym("t_off")  # one integrator per grid: time enters as t_off + t
-        dae = dict(x=x, t=t, p=t_off, ode=ca.substitute(ode, t, t + t_off))
-        # the stall is expected and reported in the stats: no SUNDIALS warning spam
-        opts = dict(reltol=rtol, abstol=atol, max_num_steps=stall_steps, disable_internal_warnings=True)
-        # (CasADi jit of the RHS was measured: 25.2 s vs 25.5 s end to end for the 20 s
-        # run, compile time included, so the VM is used: no C files at all.)
-        self.grid = OUTPUT_DT * np.arange(1, n_chunk + 1)
-        self.wait, self.backoff, self.fine_ok = 0, 1, FINE_OK
-        self.h, self.n_lie = slide_h, int(round(OUTPUT_DT / slide_h))
-        self.chunk = ca.integrator("ct_chunk", "cvodes", dae, 0.0, self.grid, opts)
-        self.one = ca.integrator("ct_one", "cvodes", dae, 0.0, [OUTPUT_DT],
-                                 dict(opts, max_num_steps=min(RETRY_STEPS, stall_steps)))
-        self.lie = _lie_block(x, t, ode, slide_h, self.n_lie)
-        self.stats = dict(nsteps=0, nfevals=0, njacevals=0, netfails=0, nncfails=0, chunks=0,
-                          failed_cvodes_calls=0, stalled_intervals=0, lie_steps=0, lie_step_s=slide_h,
-                          stall_windows=[])
+    def __init__(self, M, compensated, rtol, atol, n_chunk, max_steps=CT_MAX_STEPS, slide_h=SLIDE_H):
+        x, t, ode, x0, labels, sigf, names = _ct_setup(M, compensated)
+        self.x0, self.labels, self.sigf, self.names = x0, labels, sigf, names
+        self.n_chunk, self.jump = n_chunk, compensated
+        self.opts = dict(reltol=rtol, abstol=atol, disable_internal_warnings=True, nonlin_conv_coeff=NEWTON_COEFF)
+        self.max_steps = max_steps
+        bounds = _adaptive_bounds(M, labels)
+        self.box_idx = np.array([labels.index(k) for k in bounds])
+        self.box_lo = np.array([bounds[k][0] for k in bounds])
+        self.box_hi = np.array([bounds[k][1] for k in bounds])
+        self.clip_fun = ca.Function("box_clip", [x], [_box_clip(x, self.box_idx, self.box_lo, self.box_hi)])
+        tau, t_off, dt, sigma = (ca.SX.sym(n) for n in ("tau", "t_off", "dt", "sigma"))
+        fields = {"free": ode}
+        if compensated:
+            s, ds, i_th = _switching_function(M, x, t, labels)
+            e = ca.DM.zeros(x.numel())
+            e[i_th] = 1.0
+            f_x = ca.Function("f", [x, t], [ode])
+            df_th = ca.Function("df_dtau_hat", [x, t], [ca.jtimes(ode, x, e)])
 
-    def _count(self, I):
-        st = I.stats()
-        for a, b in (("nsteps", "nsteps"), ("nfevals", "nfevals"), ("njacevals", "n_call_jacF"),
-                     ("netfails", "netfails"), ("nncfails", "nncfails")):
-            self.stats[a] += int(st.get(b, 0))
+            def one_sided(sg):
+                d = sg * ca.fmax(0, JUMP_EPS - sg * s)   # s shift that puts the state on side sg
+                xs = x + e * (d / ds)
+                return f_x(xs, t) - df_th(xs, t) * (d / ds)
 
-    def run_chunk(self, xk, tk, m):
-        """States at tk + grid[:r], 1 <= r <= m: one CVODES call over m intervals, or, in
-        or after a stall, single intervals until FINE_OK consecutive CVODES successes."""
-        if self.fine_ok >= FINE_OK:
-            try:
-                Xc = np.array(self.chunk(x0=xk, p=tk)["xf"]).T[:m]
-                self._count(self.chunk)
-                self.stats["chunks"] += 1
-                return Xc
-            except RuntimeError:  # a stall somewhere in the chunk: redo it finely
-                self.stats["failed_cvodes_calls"] += 1
-                self.fine_ok = 0
-        rows = []
-        for i in range(m):
-            xk = self.interval(xk, tk + i * OUTPUT_DT)
-            rows.append(xk)
-            if self.fine_ok >= FINE_OK:
+            f_p, f_m = one_sided(1), one_sided(-1)
+            grad, s_t = ca.jacobian(s, x), ca.jacobian(s, t)
+            a_p, a_m = ca.mtimes(grad, f_p) + s_t, ca.mtimes(grad, f_m) + s_t
+            # lambda makes ds/dt = -SLIDE_KAPPA*s: 0 on the surface (Filippov), and the
+            # drift of s off it (local errors, amplified ~1e7 from y into s) decays
+            # clamped to [0, 1]: inside the sliding region it is there anyway, and past an
+            # exit (detected on the output grid) the field continues as the exit side's
+            # f_+ or f_- instead of running into a_- = a_+, where lambda is singular
+            lam = ca.fmin(ca.fmax((a_m + SLIDE_KAPPA * s) / (a_m - a_p), 0), 1)
+            fields = {"free": one_sided(sigma), "slide": f_m + lam * (f_p - f_m)}
+            # the integrator's resolution of s: a step accepted with WRMS local error <= 1
+            # (weights w = rtol|x| + atol) has |ds| <= |grad s . e| <= sqrt(n)*||grad s * w||_2
+            # (Cauchy-Schwarz); |s| below that is indistinguishable from 0 at these
+            # tolerances (~1e-4 V/s at rtol 1e-10: s amplifies y by ~1e7 through y'')
+            band = ca.sqrt(float(x.numel())) * ca.norm_2(grad.T * (rtol * ca.fabs(x) + atol))
+            self.s_fun = ca.Function("s", [x, t], [s, band])
+            # projection onto s = target, smallest in the integrator's error norm: each
+            # Newton step moves x by w*grad (target - s)/(grad.w.grad), w = (rtol|x| + atol)^2
+            target, xn = ca.SX.sym("target"), x
+            for _ in range(2):
+                s_n, g_n = ca.substitute(s, x, xn), ca.substitute(grad, x, xn).T
+                w = (rtol * ca.fabs(xn) + atol) ** 2
+                xn = xn + w * g_n * ((target - s_n) / ca.dot(g_n, w * g_n))
+            self.onto_fun = ca.Function("onto", [x, t, target], [xn])
+            self.err_weight = lambda v: rtol * np.abs(v) + atol
+            self.a_fun = ca.Function("a_pm", [x, t], [a_p, a_m])
+        E = ca.SX(0, 1)
+        self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
+                                   [dt * ca.substitute(rhs, t, t_off + tau * dt), E, E, E],
+                                   ca.dyn_in(), ca.dyn_out()) for m, rhs in fields.items()}
+        self._integrators = {}
+        self._lie = _lie_block(x, t, ode, slide_h, int(round(OUTPUT_DT / slide_h)),
+                               self.box_idx, self.box_lo, self.box_hi)
+        self.h_lie = slide_h
+        # the first interval alone: tau_pd(0) != 0 kicks v, a transient of > 4000 steps
+        self.sigma, self.sliding, self.armed, self.n_next = 1.0, False, True, 1
+        if compensated:
+            self.sigma = 1.0 if float(self.s_fun(x0, 0.0)[0]) >= 0 else -1.0
+        self.stats = dict(nsteps=0, nfevals=0, njacevals=0, netfails=0, nncfails=0, cvodes_calls=0,
+                          failed_cvodes_calls=0, projection_events=0, jump_crossings=0,
+                          sliding_entries=0, sliding_exits=0, event_location_calls=0,
+                          surface_projection_max=0.0, split_segments=0,
+                          sliding_windows=[], fallback_intervals=0, lie_steps=0, lie_step_s=slide_h,
+                          fallback_windows=[])
+
+    # -- integration primitives
+    def _integrator(self, mode, n, chunk):
+        """CVODES over tau = 1..n; a chunk (output intervals) has the CHUNK_MAX_STEPS budget per
+        output, a segment's grid (one interval or less, split in n) CT_MAX_STEPS per output."""
+        key = (mode, n, chunk)
+        if key not in self._integrators:
+            opts = dict(self.opts, max_num_steps=min(self.max_steps, CHUNK_MAX_STEPS) if chunk else self.max_steps)
+            self._integrators[key] = ca.integrator(f"ct_{mode}_{n}_{'c' if chunk else 'g'}", "cvodes",
+                                                   self.dae[mode], 0.0, [float(k) for k in range(1, n + 1)], opts)
+        return self._integrators[key]
+
+    def _run(self, n, xk, tk, dt=OUTPUT_DT):
+        """States at tk + dt*[1..n] in the current mode (RuntimeError if CVODES gives up)."""
+        I = self._integrator("slide" if self.sliding else "free", n, n > 1 and dt == OUTPUT_DT)
+        self.stats["cvodes_calls"] += 1
+        try:
+            X = np.array(I(x0=xk, p=[tk, dt, self.sigma])["xf"]).T
+        finally:
+            st = I.stats()
+            for a, b in (("nsteps", "nsteps"), ("nfevals", "nfevals"), ("njacevals", "n_call_jacF"),
+                         ("netfails", "netfails"), ("nncfails", "nncfails")):
+                self.stats[a] += int(st.get(b, 0))
+        return X
+
+    def _indicator(self, X, T, kind="mode"):
+        """Event function on rows X at times T (< 0: the event has happened), unbanded:
+        kind "box": the smallest distance inside the projection box (< 0: a bound
+        crossed); kind "mode": sigma*s in free mode (< 0: across the surface),
+        min(a_-, -a_+) in sliding (< 0: one field turned away)."""
+        if kind == "box":
+            Z = X[:, self.box_idx]
+            return np.minimum(Z - self.box_lo, self.box_hi - Z).min(axis=1)
+        if self.sliding:
+            a_p, a_m = self.a_fun.map(len(T))(X.T, T[None, :])
+            return np.minimum(np.array(a_m).ravel(), -np.array(a_p).ravel())
+        return self.sigma * np.array(self.s_fun.map(len(T))(X.T, T[None, :])[0]).ravel()
+
+    def _scan(self, X, T):
+        """(k, k0, armed, kind) of rows X at times T: the first row k where an event is
+        detected (None if none), the row k0 <= k where its indicator last turned negative
+        (the bracket [k0 - 1, k0] is refined), whether crossing detection is armed after
+        the rows up to k (or all rows), and the event's kind ("box" or "mode").
+
+        Box: a projected state outside its box (the bound crossed by a step). Mode: see
+        _indicator. After an exit or a crossing the state sits on the surface, where the
+        sign of s is noise: the integrator resolves s only to its band
+        (sqrt(n)*||grad s * w||_2). The crossing detection is then disarmed until
+        sigma*s > band once (the trajectory has left the surface); a disarmed crossing
+        is detected only at sigma*s < -band."""
+        out = np.flatnonzero(self._indicator(X, T, "box") < 0)
+        k_box = int(out[0]) if out.size else None
+        k, k0, armed = None, None, True
+        if self.jump and self.sliding:
+            neg = np.flatnonzero(self._indicator(X, T) < 0)
+            if neg.size:
+                k = k0 = int(neg[0])
+        elif self.jump:
+            s, b = (np.array(v).ravel() for v in self.s_fun.map(len(T))(X.T, T[None, :]))
+            g = self.sigma * s
+            arm = np.full(len(T), self.armed)
+            if not self.armed:
+                up = np.flatnonzero(g > b)
+                if up.size:
+                    arm[up[0]:] = True
+            hit = np.flatnonzero(np.where(arm, g < 0, g < -b))
+            if hit.size:
+                k = int(hit[0])
+                pos = np.flatnonzero(g[:k] >= 0)
+                k0 = int(pos[-1]) + 1 if pos.size else 0
+            armed = bool(arm[-1] if k is None else arm[k])
+        if k_box is not None and (k is None or k_box < k0):
+            return k_box, k_box, (self.armed if k_box == 0 else self._scan_arm(X[:k_box], T[:k_box])), "box"
+        return k, k0, armed, "mode"
+
+    def _scan_arm(self, X, T):
+        """Arming after rows X (no event among them)."""
+        if not self.jump or self.sliding or self.armed:
+            return self.armed
+        s, b = (np.array(v).ravel() for v in self.s_fun.map(len(T))(X.T, T[None, :]))
+        return bool(np.any(self.sigma * s > b))
+
+    def _project(self, xk):
+        return np.array(self.clip_fun(xk)).ravel()
+
+    # -- events
+    def _transition(self, x, t):
+        """Mode change at a located switching event; returns the state to continue from.
+
+        Entering sliding, the state is projected onto s = 0, by the correction that is
+        smallest in the integrator's error norm (the exact sliding solution has s = 0; the
+        located state is off it by the location tolerance; the largest correction, in
+        units of the error weights, is reported as surface_projection_max). After a
+        crossing or an exit the crossing detection is disarmed (see _scan)."""
+        a_p, a_m = (float(v) for v in self.a_fun(x, t))
+        st = self.stats
+        self.armed = False
+        if self.sliding:   # the field that turned away decides the side
+            self.sliding, self.sigma = False, (-1.0 if a_m < -a_p else 1.0)
+            st["sliding_exits"] += 1
+            st["sliding_windows"][-1][1] = round(t, 9)
+            return x
+        other = a_m if self.sigma > 0 else a_p       # the far side's ds/dt
+        if other * self.sigma > 0:                    # it points back: Filippov sliding
+            self.sliding = True
+            st["sliding_entries"] += 1
+            st["sliding_windows"].append([round(t, 9), None])
+            return self._onto(x, t, 0.0)
+        self.sigma = -self.sigma                      # transversal crossing
+        st["jump_crossings"] += 1
+        return x
+
+    def _onto(self, x, t, target):
+        xn = self._project(np.array(self.onto_fun(x, t, target)).ravel())
+        self.stats["surface_projection_max"] = max(self.stats["surface_projection_max"],
+                                                   float(np.max(np.abs(xn - x) / self.err_weight(x))))
+        return xn
+
+    def _grid(self, xa, ta, tb):
+        """(times, states) at LOC_GRID equal steps over (ta, tb] (one CVODES call)."""
+        X = self._run(LOC_GRID, xa, ta, (tb - ta) / LOC_GRID)
+        return ta + (tb - ta) * np.arange(1, LOC_GRID + 1) / LOC_GRID, X
+
+    def _locate(self, a, x_a, b, x_b, kind):
+        """Refine a bracket (indicator >= 0 at a, < 0 at b) to EVENT_T_TOL, a factor
+        LOC_GRID per CVODES call; returns (t, x) at its right end."""
+        while b - a > EVENT_T_TOL:
+            Tr, Xr = self._grid(x_a, a, b)
+            self.stats["event_location_calls"] += 1
+            neg = np.flatnonzero(self._indicator(Xr, Tr, kind) < 0)
+            if not neg.size:                 # the re-integration puts it at b
                 break
-        return np.array(rows)
+            k = int(neg[0])
+            if k:
+                a, x_a = Tr[k - 1], Xr[k - 1]
+            b, x_b = Tr[k], Xr[k]
+        return b, x_b
 
-    def interval(self, xk, tk):
-        """One output interval: CVODES, unless inside a stall (then LIE with backoff).
-
-        After a failed retry the next retry waits twice as many intervals (up to
-        ``MAX_BACKOFF``): a failing CVODES call costs RETRY_STEPS chattering steps,
-        more than the LIE interval itself.
-        """
-        if self.wait == 0:
+    def _segment(self, xa, ta, tb, depth=0):
+        """State at tb from (xa, ta) in the current mode, switching events in between
+        located and handled: each pass integrates to tb with LOC_GRID output points and
+        scans them; an event's bracket is refined (_locate), the state just past it gets
+        the transition and the pass continues in the new mode. A CVODES failure (a mode's
+        field integrated past its event until it breaks down) halves the segment (at most
+        MAX_SPLIT_DEPTH times)."""
+        for _ in range(MAX_EVENTS_PER_INTERVAL):
+            if tb - ta <= EVENT_T_TOL:
+                return xa
+            k, _, _, kind = self._scan(xa[None, :], np.array([ta]))
+            if k == 0:                          # an event exactly at the start
+                xa = self._box_event(xa) if kind == "box" else self._transition(xa, ta)
+                continue
             try:
-                xn = np.array(self.one(x0=xk, p=tk)["xf"]).ravel()
-                self._count(self.one)
-                self.backoff = 1
-                self.fine_ok += 1
-                return xn
+                T, X = self._grid(xa, ta, tb)
+            except RuntimeError:
+                if depth >= MAX_SPLIT_DEPTH:
+                    raise
+                self.stats["split_segments"] += 1
+                tm = 0.5 * (ta + tb)
+                return self._segment(self._segment(xa, ta, tm, depth + 1), tm, tb, depth + 1)
+            k, k0, armed, kind = self._scan(X, T)
+            self.armed = armed
+            if k is None:
+                return X[-1]
+            t_ev, x_ev = self._locate(*((T[k0 - 1], X[k0 - 1]) if k0 else (ta, xa)), T[k0], X[k0], kind)
+            xa, ta = (self._box_event(x_ev) if kind == "box" else self._transition(x_ev, t_ev)), t_ev
+        raise RuntimeError(f"more than {MAX_EVENTS_PER_INTERVAL} switching events in one output interval")
+
+    # -- public
+    def advance(self, xk, tk, m):
+        """States at tk + OUTPUT_DT*[1..r], 1 <= r <= m, and the sliding flag at each."""
+        n = min(self.n_next, m)
+        slid = self.sliding
+        if n > 1:
+            try:
+                X = self._run(n, xk, tk)
             except RuntimeError:
                 self.stats["failed_cvodes_calls"] += 1
-                self.wait, self.backoff = self.backoff, min(2 * self.backoff, MAX_BACKOFF)
-        self.wait -= 1
-        self.fine_ok = 0
-        z = np.array(self.lie(np.r_[xk, tk]))[:, -1]
-        self.stats["stalled_intervals"] += 1
-        self.stats["lie_steps"] += self.n_lie
-        w = self.stats["stall_windows"]
+                n = self.n_next = 1
+            else:
+                T = tk + OUTPUT_DT * np.arange(1, n + 1)
+                k, _, armed, _ = self._scan(X, T)
+                if k is None:
+                    self.armed = armed
+                    self.n_next = min(2 * n, self.n_chunk)
+                    return X, np.full(n, slid)
+                self.n_next = min(SHORT_CHUNK, self.n_chunk)
+                if k:       # the interval with the event is redone alone
+                    self.armed = self._scan_arm(X[:k], T[:k])
+                rows, fl = self._one(*((X[k - 1], T[k - 1]) if k else (xk, tk)))
+                return np.vstack([X[:k], rows]), np.r_[np.full(k, slid), fl]
+        rows, fl = self._one(xk, tk)
+        self.n_next = min(2, self.n_chunk) if self.n_next == 1 else self.n_next
+        return rows, fl
+
+    def _one(self, xk, tk):
+        """One output interval by _segment (projected fallback if CVODES cannot finish it)."""
+        try:
+            x = self._segment(xk, tk, tk + OUTPUT_DT)
+        except RuntimeError:
+            self.stats["failed_cvodes_calls"] += 1
+            return self._fallback(xk, tk)
+        return x[None, :], np.array([self.sliding])
+
+    def _box_event(self, x):
+        """A located bound crossing: the projected states are clipped to their box (the
+        firmware's projection of a step, symbolic.projection.clip; here a move of at most
+        |rate| x EVENT_T_TOL) and CVODES restarts from there."""
+        self.stats["projection_events"] += 1
+        return self._project(x)
+
+    def _fallback(self, xk, tk):
+        """One output interval of projected linearly implicit Euler on f itself."""
+        z = np.array(self._lie(np.r_[xk, tk]))[:, -1]
+        st = self.stats
+        st["fallback_intervals"] += 1
+        st["lie_steps"] += int(round(OUTPUT_DT / self.h_lie))
+        w = st["fallback_windows"]
         if w and abs(w[-1][1] - tk) < 1e-9:
             w[-1][1] = round(tk + OUTPUT_DT, 9)
         else:
             w.append([round(tk, 9), round(tk + OUTPUT_DT, 9)])
-        return z[:-1]
+        if self.sliding:
+            st["sliding_windows"][-1][1] = round(tk, 9)
+        self.sliding, self.armed = False, False
+        if self.jump:
+            self.sigma = 1.0 if float(self.s_fun(z[:-1], tk + OUTPUT_DT)[0]) >= 0 else -1.0
+        self.n_next = 1
+        return z[None, :-1], np.array([False])
 
 
-def _lie_block(x, t, ode, h, n):
-    """n linearly implicit Euler steps of size h on z = [x; t] (dense solve)."""
+def _box_clip(xv, box_idx, lo, hi):
+    """xv with its projected states clipped to the box (symbolic.projection.clip)."""
+    n = xv.numel()
+    parts = ca.vertsplit(xv, list(range(n + 1)))
+    for i, k in enumerate(box_idx):
+        parts[int(k)] = clip(parts[int(k)], float(lo[i]), float(hi[i]))
+    return ca.vertcat(*parts)
+
+
+def _lie_block(x, t, ode, h, n, box_idx, lo, hi):
+    """n projected linearly implicit Euler steps of size h on z = [x; t]:
+    x+ = P(x + (I - hJ)^-1 h f(x)), P the clip of the projected states to their box
+    (symbolic.projection.clip, the firmware's projection of a step)."""
     nx = x.numel()
     fJ = ca.Function("fJ", [x, t], [ode, ca.jacobian(ode, x)])
     z = ca.MX.sym("z", nx + 1)
     f, J = fJ(z[:nx], z[nx])
-    dx = ca.solve(ca.MX.eye(nx) - h * J, h * f)
-    step = ca.Function("lie_step", [z], [ca.vertcat(z[:nx] + dx, z[nx] + h)])
+    xn = _box_clip(z[:nx] + ca.solve(ca.MX.eye(nx) - h * J, h * f), box_idx, lo, hi)
+    step = ca.Function("lie_step", [z], [ca.vertcat(xn, z[nx] + h)])
     return step.mapaccum("lie_block", n)
 
 
 def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=SLIDE_H):
-    x, t, ode, x0, labels, sigf, names = _ct_setup(M, compensated)
     n_chunk = max(1, int(round(chunk / OUTPUT_DT)))
-    # baseline: its stalls are projection chatter of theta_p_hat on a bound, where the
-    # LIE fallback overshoots the box (measured 3.8e-5 vs 1e-5) and changes the RMS
-    # error 2x: CVODES gets a budget that resolves them (LIE only as a last resort)
-    S = _CtStepper(x, t, ode, rtol, atol, n_chunk, slide_h,
-                   STALL_STEPS if compensated else BASELINE_STALL_STEPS)
+    S = _CtSolver(M, compensated, rtol, atol, n_chunk, slide_h=slide_h)
+    x0, labels, sigf, names = S.x0, S.labels, S.sigf, S.names
     amp = M.cfg["reference"]["amplitude"]
     n_total = int(round(duration / OUTPUT_DT))
-    T, Xs = [0.0], [x0]
+    T, Xs, SL = [0.0], [x0], [S.sliding]
     res = dict(diverged=False, t_diverged=None, solver_failed=False, solver_message="")
     xk, k = x0.copy(), 0
     w0 = time.perf_counter()
+    last = w0
     while k < n_total:
-        m = min(n_chunk, n_total - k)
         tk = k * OUTPUT_DT
-        Xc = S.run_chunk(xk, tk, m)
+        Xc, fl = S.advance(xk, tk, n_total - k)
         m = Xc.shape[0]
-        tc = tk + S.grid[:m]
+        tc = tk + OUTPUT_DT * np.arange(1, m + 1)
         bad = _diverged_index(Xc, amp)
         if bad is not None:
-            T += list(tc[:bad]); Xs += list(Xc[:bad])
+            T += list(tc[:bad]); Xs += list(Xc[:bad]); SL += list(fl[:bad])
             res.update(diverged=True, t_diverged=float(tc[bad]))
             break
-        T += list(tc); Xs += list(Xc)
+        T += list(tc); Xs += list(Xc); SL += list(fl)
         xk, k = Xc[-1], k + m
-        _progress(f"simulate[{'compensated' if compensated else 'baseline'}] t={k * OUTPUT_DT:.3f}/"
-                  f"{duration:g} s  cvodes steps={S.stats['nsteps']}  stalled 1-ms intervals="
-                  f"{S.stats['stalled_intervals']}  wall={time.perf_counter() - w0:.1f} s", progress)
+        now = time.perf_counter()
+        if now - last > 1.0 or k >= n_total:
+            last = now
+            _progress(f"simulate[{'compensated' if compensated else 'baseline'}] t={k * OUTPUT_DT:.3f}/"
+                      f"{duration:g} s  cvodes steps={S.stats['nsteps']}  sliding entries="
+                      f"{S.stats['sliding_entries']}  wall={now - w0:.1f} s", progress)
     wall = time.perf_counter() - w0
     T, X = np.array(T), np.array(Xs)
     sig, ref = _eval_signals(sigf, names, T, X)
     stats = S.stats
-    stats["stall_time_s"] = stats["stalled_intervals"] * OUTPUT_DT
+    stats.update(rtol=rtol, atol=atol)
+    if stats["sliding_windows"] and stats["sliding_windows"][-1][1] is None:
+        stats["sliding_windows"][-1][1] = round(float(T[-1]), 9)
+    stats["sliding_time_s"] = round(sum(b - a for a, b in stats["sliding_windows"]), 9)
+    stats["fallback_time_s"] = stats["fallback_intervals"] * OUTPUT_DT
     if compensated:
         sig["v_dot_nn"] = _v_dot_nn(M, X, sig, labels)
-        stats["v_dot_nn_sign_changes"] = int(np.count_nonzero(np.diff(np.signbit(sig["v_dot_nn"]))))
+        sig["sliding"] = np.array(SL, dtype=float)
     return Result("continuous", compensated, T, X, labels, sig, ref, wall_time=wall, stats=stats,
                   bounds=_adaptive_bounds(M, labels), cfg=M.cfg, **res)
 
@@ -432,16 +741,24 @@ def _sampled_signals(M, T, X, nxp):
 
 
 # ----------------------------------------------------------------------------- public API
+def ct_tolerances(cfg, compensated):
+    """(rtol, atol) of a continuous run: the loop's CT_TOLERANCES, or the config's
+    simulation.rtol/atol where those are tighter (the config value is an upper bound:
+    a looser tolerance than the loop's verified one would not be converged)."""
+    r, a = CT_TOLERANCES["compensated" if compensated else "baseline"]
+    return min(r, float(cfg["simulation"]["rtol"])), min(a, float(cfg["simulation"]["atol"]))
+
+
 def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, progress=sys.stderr,
              rtol=None, atol=None, chunk=1.0, model=None, measurement=None, decimate=None,
              block=200, compile_c=True, slide_h=SLIDE_H):
     """Simulate the closed loop; returns a :class:`Result` (metrics: :func:`metrics`).
 
     loop="continuous": CVODES on closed_loop_ct / baseline_ct (compensated=False),
-    tolerances simulation.rtol/atol unless given. loop="sampled": the firmware step
+    tolerances :func:`ct_tolerances` (the loop's CT_TOLERANCES, or the config's tighter
+    ones) unless *rtol*/*atol* are given. loop="sampled": the firmware step
     (compensated only); *measurement* (default: the config's [measurement] table)
-    applies here only. *progress*: stream for
-    progress lines (None = quiet).
+    applies here only. *progress*: stream for progress lines (None = quiet).
     """
     cfg = cfg if cfg is not None else piezoctl.load_config()
     M = model if model is not None else piezoctl.build_model(cfg)
@@ -449,9 +766,9 @@ def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, pr
     if loop == "continuous":
         if measurement is not None and measurement.active():
             raise ValueError("measurement model: sampled loop only (noise has no ODE meaning)")
-        return _simulate_ct(M, duration, compensated,
-                            cfg["simulation"]["rtol"] if rtol is None else rtol,
-                            cfg["simulation"]["atol"] if atol is None else atol, progress, chunk, slide_h)
+        rtol_d, atol_d = ct_tolerances(cfg, compensated)
+        return _simulate_ct(M, duration, compensated, rtol_d if rtol is None else rtol,
+                            atol_d if atol is None else atol, progress, chunk, slide_h)
     if loop == "sampled":
         if not compensated:
             raise ValueError("sampled loop: the firmware step is the compensated controller only")
@@ -506,11 +823,13 @@ def metrics(res):
     m["periods"] = [dict(t0=a, t1=b, rms_e=_finite(r), max_abs_e=_finite(x)) for a, b, r, x in period_errors(res)]
     m["max_abs_v"] = _finite(np.max(np.abs(_v(res))))
     if "v_dot_nn" in res.signals:
+        st = res.stats
         m["sliding"] = dict(
-            note="Filippov chatter on v'_nn = 0 (k = 0 jump unit): 1-ms intervals CVODES could not "
-                 "finish in its step budget were integrated by linearly implicit Euler",
-            stall_time_s=res.stats.get("stall_time_s"), stall_windows=res.stats.get("stall_windows"),
-            v_dot_nn_sign_changes_on_output_grid=res.stats.get("v_dot_nn_sign_changes"))
+            note="Filippov sliding on v'_nn = 0 (k = 0 jump unit), integrated by CVODES on the "
+                 "sliding field f_- + lambda (f_+ - f_-); windows are [entry, exit] event times",
+            sliding_time_s=st.get("sliding_time_s"), sliding_windows=st.get("sliding_windows"),
+            transversal_crossings=st.get("jump_crossings"),
+            fallback_time_s=st.get("fallback_time_s"), fallback_windows=st.get("fallback_windows"))
     m["max_abs_tau_pr"] = _finite(np.max(np.abs(res.col("tau_pr"))))
     e2 = _e2(res)
     if e2 is not None and res.compensated:

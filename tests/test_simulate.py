@@ -1,8 +1,10 @@
-"""Simulation: convergence, boundedness, metrics/JSON hygiene (short horizons, CI-fast).
+"""Simulation: convergence, projection bounds, the LIE fallback, metrics/JSON hygiene.
 
-Tolerances: the issue's 1e-6 max-norm criterion on y (amplitude 3) for both
-convergence checks; projection bounds are checked exactly (CVODES may overshoot
-a bound by its local error, so the continuous check allows atol).
+Convergence uses the issue's criterion: a 10x tighter tolerance changes y(t) (amplitude
+3) by < 1e-6 in max norm, here over the whole 20 s scenario (both loops; the compensated
+one slides on v'_nn = 0 in 7 windows). Projection bounds are checked exactly: the
+continuous loop locates every bound crossing and projects the state onto the box there
+(docs/reproduction.md, "Projection"), so no tolerance is needed or allowed.
 """
 import copy
 import json
@@ -26,20 +28,53 @@ def model(cfg):
     return piezoctl.build_model(cfg)
 
 
-def test_continuous_converges_in_tolerance(cfg, model):
-    """rtol 1e-8 -> 1e-10 changes y by < 1e-6 over the first 0.5 s (before any sliding episode)."""
-    a = sim.simulate(cfg, duration=0.5, model=model, progress=None)
-    b = sim.simulate(cfg, duration=0.5, model=model, progress=None, rtol=1e-10, atol=1e-12)
-    assert not (a.solver_failed or b.solver_failed or a.diverged or b.diverged)
+@pytest.fixture(scope="module")
+def paper_20s(cfg, model):
+    """The paper scenario, both continuous runs at their default tolerances (~2.5 s wall)."""
+    comp = sim.simulate(cfg, model=model, progress=None)
+    base = sim.simulate(cfg, model=model, progress=None, compensated=False)
+    return comp, base
+
+
+@pytest.fixture(scope="module")
+def tight_20s(cfg, model):
+    """Both loops at 10x tighter rtol and atol than their defaults (~3.5 s wall)."""
+    out = []
+    for compensated in (True, False):
+        r, a = sim.ct_tolerances(cfg, compensated)
+        out.append(sim.simulate(cfg, model=model, progress=None, compensated=compensated,
+                                rtol=r / 10, atol=a / 10))
+    return tuple(out)
+
+
+def _clean(r):
+    return not (r.diverged or r.solver_failed) and r.stats["fallback_intervals"] == 0
+
+
+def test_continuous_converges_in_tolerance(paper_20s, tight_20s):
+    """Compensated loop, 0-20 s, through all its sliding episodes: rtol/atol 1e-11/1e-13 ->
+    1e-12/1e-14 changes y by < 1e-6 (measured 1.1e-7)."""
+    a, b = paper_20s[0], tight_20s[0]
+    assert _clean(a) and _clean(b)
+    assert a.stats["sliding_entries"] > 0 and b.stats["sliding_entries"] == a.stats["sliding_entries"]
     assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="measured: rtol 1e-8 vs 1e-10 differ by 4.1e-6 at t=1 ms, in the initial "
-                   "transient (tau_pd(0) != 0 kicks v); docs/reproduction.md")
-def test_baseline_converges_in_tolerance(cfg, model):
-    a = sim.simulate(cfg, duration=2.0, compensated=False, model=model, progress=None)
-    b = sim.simulate(cfg, duration=2.0, compensated=False, model=model, progress=None, rtol=1e-10, atol=1e-12)
+def test_baseline_converges_in_tolerance(paper_20s, tight_20s):
+    """Baseline loop, 0-20 s: rtol/atol 1e-12/1e-14 -> 1e-13/1e-15 changes y by < 1e-6
+    (measured 1.2e-7; at the old default 1e-8 the change was 1.9e-3)."""
+    a, b = paper_20s[1], tight_20s[1]
+    assert _clean(a) and _clean(b)
     assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
+
+
+def test_config_tolerance_is_an_upper_bound(cfg):
+    """simulation.rtol/atol (1e-8/1e-10 shipped) only tighten the per-loop defaults."""
+    assert sim.ct_tolerances(cfg, True) == sim.CT_TOLERANCES["compensated"]
+    assert sim.ct_tolerances(cfg, False) == sim.CT_TOLERANCES["baseline"]
+    c = copy.deepcopy(cfg)
+    c["simulation"].update(rtol=1e-13, atol=1e-15)
+    assert sim.ct_tolerances(c, True) == (1e-13, 1e-15)
 
 
 def test_sampled_converges_in_plant_substeps(cfg, model):
@@ -55,18 +90,103 @@ def test_sampled_converges_in_plant_substeps(cfg, model):
     assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
 
 
-@pytest.mark.xfail(strict=True, reason="measured: CVODES steps over the discontinuous projection rate and leaves "
-                   "theta_p_hat[0] ~1e-9 outside [1e-6, 1e-5] (>> atol); docs/reproduction.md")
-def test_baseline_bounded_20s_within_projection(cfg, model):
-    """The 'without compensator' loop over the paper's 20 s: finite, theta_p_hat inside its box."""
-    r = sim.simulate(cfg, duration=20.0, compensated=False, model=model, progress=None, chunk=20.0)
-    assert not r.diverged and not r.solver_failed
-    assert np.all(np.isfinite(r.x))
-    m = sim.metrics(r)
+def _assert_in_box(r):
     for name, (lo, hi) in r.bounds.items():
         x = r.col(name)
-        assert np.all(x >= lo - cfg["simulation"]["atol"]) and np.all(x <= hi + cfg["simulation"]["atol"]), name
-    assert len(m["periods"]) == 1  # one full period after the first in 20 s at 0.1 Hz
+        assert np.all(x >= lo) and np.all(x <= hi), (name, x.min() - lo, x.max() - hi)
+
+
+def test_baseline_bounded_20s_within_projection(paper_20s):
+    """The 'without compensator' loop over the paper's 20 s: finite, theta_p_hat inside its
+    box exactly. A BDF step over a bound lands outside it by its local error (the rate
+    beyond is 0, so it would stay there: measured 1.8e-9 over theta_max[0] = 1e-5 at rtol
+    1e-8 before); the crossing is now located (to EVENT_T_TOL) and the state projected."""
+    _, r = paper_20s
+    assert not r.diverged and not r.solver_failed
+    assert np.all(np.isfinite(r.x))
+    assert r.stats["projection_events"] > 0      # the bounds are reached: the check is not vacuous
+    _assert_in_box(r)
+    assert len(sim.metrics(r)["periods"]) == 1   # one full period after the first in 20 s at 0.1 Hz
+
+
+def test_compensated_20s_completes_finite(paper_20s):
+    """Through the sliding episodes (Filippov sliding mode), with no fallback: all finite."""
+    comp, _ = paper_20s
+    assert not comp.diverged and not comp.solver_failed
+    assert comp.t[-1] == pytest.approx(20.0)
+    assert np.all(np.isfinite(comp.x))
+    assert comp.stats["sliding_entries"] > 0 and comp.stats["sliding_time_s"] > 0  # reported, not hidden
+    assert comp.stats["fallback_intervals"] == 0
+
+
+def test_compensated_20s_within_projection(paper_20s):
+    """theta_p_hat, mu_hat, K_a_hat inside their boxes exactly (the LIE fallback used to step
+    over the bound, theta_p_hat[0] = 1.0011e-5 > 1e-5; the fallback is no longer needed)."""
+    comp, _ = paper_20s
+    assert comp.stats["projection_events"] > 0
+    _assert_in_box(comp)
+    assert all(d["within"] for d in sim.metrics(comp)["adaptive"].values() if "within" in d)
+
+
+def _lie_window(model, x0, t0, t1, h, S):
+    x, t, ode, *_ = sim._ct_setup(model, True)
+    n = int(round((t1 - t0) / h))
+    Z = np.array(sim._lie_block(x, t, ode, h, n, S.box_idx, S.box_lo, S.box_hi)(np.r_[x0, t0]))
+    return Z[:-1].T   # (n, nx): the states after each step
+
+
+def test_lie_fallback_first_order_to_the_filippov_solution(model, paper_20s, tight_20s):
+    """The fallback (projected linearly implicit Euler on the raw discontinuous f, h = SLIDE_H)
+    over the sliding window 6.228-6.234 s, from the hybrid solution at 6.22 s, against the
+    hybrid (Filippov sliding mode) solution to 6.24 s.
+
+    LIE is order 1: its error is E(h) = C*h + O(h^2), so E(h/2)/E(h) = 1/2 up to the
+    higher-order term (measured with h/4 too: the ratios are 0.498 and 0.497, at most 0.7 %
+    off 1/2; allowed: twice that, 1.4 %). The reference (the 10x tighter hybrid run) has an
+    error below eps = its distance to the default-tolerance run on the window (errors
+    shrink with the tolerance: 3.3e-8 vs 1.4e-7 over 20 s; eps = 1.1e-10 here), so the
+    measured e_i = E_i +- eps and the measured ratio lies in
+    [(1/2 - q)/(1 + q), (1/2 + q)/(1 - q)], q = eps/e(h), widened by the 1.4 %.
+    Measured: e = 1.42e-6, 7.06e-7 (ratio 0.498). A different method converging at its
+    order to the same solution checks both; the fallback at h = SLIDE_H is not within
+    1e-6 here, which is why it is a last resort (and is not used in the default run)."""
+    comp, ref = paper_20s[0], tight_20s[0]
+    i0, i1 = 6220, 6240
+    t0, t1 = comp.t[i0], comp.t[i1]
+    assert any(a < t1 and b > t0 for a, b in ref.stats["sliding_windows"])   # a sliding episode
+    S = sim._CtSolver(model, True, *sim.CT_TOLERANCES["compensated"], 1)
+    y_ref = ref.col("y")[i0 + 1:i1 + 1]
+    eps = np.max(np.abs(comp.col("y")[i0:i1 + 1] - ref.col("y")[i0:i1 + 1]))
+    e = []
+    for h in (sim.SLIDE_H, sim.SLIDE_H / 2):
+        X = _lie_window(model, ref.x[i0], t0, t1, h, S)
+        k = int(round(sim.OUTPUT_DT / h))
+        e.append(np.max(np.abs(X[k - 1::k, 0] - y_ref)))
+        box = X[:, S.box_idx]
+        assert np.all(box >= S.box_lo) and np.all(box <= S.box_hi)
+    q = eps / e[0]
+    assert q < 0.25, "the reference must resolve the LIE error"
+    lo, hi = (0.5 - q) / (1 + q) * (1 - 0.014), (0.5 + q) / (1 - q) * (1 + 0.014)
+    assert lo <= e[1] / e[0] <= hi, (e, eps)
+
+
+def test_lie_fallback_steps_are_projected(model, paper_20s):
+    """Each fallback step is a projected step: from theta_p_hat[0] just below its bound with
+    an outward rate, the unprojected LIE steps over the bound, the fallback does not."""
+    comp, _ = paper_20s
+    S = sim._CtSolver(model, True, *sim.CT_TOLERANCES["compensated"], 1)
+    i = comp.labels.index("theta_p_hat[0]")
+    k = 6220                                        # riding on theta_max[0] here
+    x0 = comp.x[k].copy()
+    hi = comp.bounds["theta_p_hat[0]"][1]
+    assert x0[i] == hi
+    x0[i] = hi - 1e-12
+    x, t, ode, *_ = sim._ct_setup(model, True)
+    free = np.array(sim._lie_block(x, t, ode, sim.SLIDE_H, 10, [], [], [])(np.r_[x0, comp.t[k]]))
+    proj = np.array(sim._lie_block(x, t, ode, sim.SLIDE_H, 10, S.box_idx, S.box_lo, S.box_hi)(
+        np.r_[x0, comp.t[k]]))
+    assert np.max(free[i]) > hi
+    assert np.max(proj[i]) <= hi and np.all(proj[S.box_idx] >= S.box_lo[:, None])
 
 
 def test_divergence_detected(cfg, model):
@@ -91,33 +211,6 @@ def test_measurement_model_changes_the_sensor_only(cfg, model):
                      measurement=mm)
     assert np.all(np.isfinite(b.x))
     assert np.max(np.abs(a.x - b.x)) > 0
-
-
-@pytest.fixture(scope="module")
-def paper_20s(cfg, model):
-    """The paper scenario, both continuous runs (~20 s wall together on 2 cores)."""
-    comp = sim.simulate(cfg, model=model, progress=None)
-    base = sim.simulate(cfg, model=model, progress=None, compensated=False)
-    return comp, base
-
-
-def test_compensated_20s_completes_finite(paper_20s):
-    """Through the Filippov stalls (LIE fallback): no divergence, no give-up, all finite."""
-    comp, _ = paper_20s
-    assert not comp.diverged and not comp.solver_failed
-    assert comp.t[-1] == pytest.approx(20.0)
-    assert np.all(np.isfinite(comp.x))
-    assert comp.stats["stalled_intervals"] > 0  # the sliding is real: report, not hide
-
-
-@pytest.mark.xfail(strict=True, reason="measured: the linearly implicit Euler fallback steps over the "
-                   "discontinuous projection; theta_p_hat[0] reaches 1.0011e-5 > 1e-5 (a step of SLIDE_H "
-                   "times the unprojected rate); docs/reproduction.md")
-def test_compensated_20s_within_projection(paper_20s):
-    comp, _ = paper_20s
-    for name, (lo, hi) in comp.bounds.items():
-        x = comp.col(name)
-        assert np.all(x >= lo - 1e-10) and np.all(x <= hi + 1e-10), name
 
 
 def test_compensator_does_not_beat_baseline_period2(paper_20s):
