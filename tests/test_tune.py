@@ -31,7 +31,7 @@ def test_gains_for_k_pd_meet_every_condition_with_margin():
 
 
 def test_mcu_20khz_config_is_feasible_and_sampled_stable():
-    """configs/mcu-20khz.toml (written by `piezoctl tune --sample-rate 20000`)."""
+    """configs/mcu-20khz.toml (`piezoctl tune --sample-rate 20000`, then gains.Gamma = 1)."""
     import os
     import pytest
     from piezoctl.verify import sampled
