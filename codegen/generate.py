@@ -92,10 +92,6 @@ def _tmpl(name: str) -> string.Template:
     return string.Template((TEMPLATES / name).read_text(encoding="utf-8"))
 
 
-def _macro(name: str) -> str:
-    return re.sub(r"[^A-Z0-9]", "_", name.upper())
-
-
 def kernel_function(M, key: str, name: str) -> ca.Function:
     """The model's function with CSE applied, renamed for its C symbol."""
     f = M.functions[key]

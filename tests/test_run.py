@@ -6,7 +6,6 @@ runs once in a session fixture; the infeasible-gain run uses a short horizon.
 """
 import html
 import json
-import os
 import re
 import subprocess
 import sys

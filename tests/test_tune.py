@@ -1,4 +1,5 @@
 """`piezoctl tune`."""
+import os
 import subprocess
 import sys
 
@@ -30,13 +31,13 @@ def test_gains_for_k_pd_meet_every_condition_with_margin():
         assert all(c["margin"] >= tune.MARGIN * (1 - 1e-6) for c in conds), (k_pd, conds)
 
 
+MCU_20KHZ = os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml")
+
+
 def test_mcu_20khz_config_is_feasible_and_sampled_stable():
     """configs/mcu-20khz.toml (`piezoctl tune --sample-rate 20000`, then gains.Gamma = 1)."""
-    import os
-    import pytest
     from piezoctl.verify import sampled
-    path = os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml")
-    cfg = piezoctl.load_config(path)
+    cfg = piezoctl.load_config(MCU_20KHZ)
     assert cfg["target"]["sample_period"] == 5e-5
     assert gains.check_gains(cfg)["feasible"]
     loop = sampled.SampledLoop(piezoctl.build_model(cfg))
@@ -62,9 +63,8 @@ def test_mcu_20khz_config_tracks_in_the_sampled_loop():
     """The shipped 20 kHz point passes run's simulation check: the firmware loop (controller_step +
     plant_step at Ts = 50 us) over the paper's 20 s, RMS e_p of the second period <= 0.1 RMS(y_d),
     every adaptive parameter inside its box (docs/verification.md: measured 0.0766)."""
-    import os
     from piezoctl import stages
-    cfg = piezoctl.load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml"))
+    cfg = piezoctl.load_config(MCU_20KHZ)
     m = _sampled_metrics(cfg)
     ok, worst = stages._tracks(cfg, m)
     assert not m["diverged"] and ok, worst
@@ -74,9 +74,8 @@ def test_mcu_20khz_config_tracks_in_the_sampled_loop():
 def test_first_20khz_point_fails_the_tracking_check():
     """The earlier tuned point (k_pd 0.0244, lambda_p 123, Gamma 10) is sampled-stable but drifts
     (W_hat): the simulation check must reject it, or the check would be vacuous."""
-    import os
     from piezoctl import stages
-    cfg = piezoctl.load_config(os.path.join(os.path.dirname(__file__), "..", "configs", "mcu-20khz.toml"))
+    cfg = piezoctl.load_config(MCU_20KHZ)
     cfg["gains"].update(lambda_p=122.881, k_pd=0.024414, k_b=190.063, K_pr=14.2572, young_weight=0.0441252,
                         Gamma=10.0)
     ok, worst = stages._tracks(cfg, _sampled_metrics(cfg))
