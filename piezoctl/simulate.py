@@ -42,6 +42,7 @@ import numpy as np
 
 import piezoctl
 from piezoctl.symbolic.projection import clip
+from piezoctl.codegen.native_ct import BAD_OUTPUT as native_bad, DONE as native_done, EVENT as native_event
 
 #: |y| beyond this many reference amplitudes is divergence (the stroke is ~A, so
 #: 100 A is far outside anything a bounded loop produces, yet still finite).
@@ -67,6 +68,8 @@ CHUNK_MAX_STEPS = 4_000
 #: 1e-3 makes the baseline 100x more accurate at rtol 1e-10 (2.3e-7 instead of 1.7e-5
 #: against the reference) at the same cost; CT_TOLERANCES are measured at 0.1
 NEWTON_COEFF = 0.1
+#: further CVODE settings of the compiled core (codegen.native_ct.NativeCt)
+NATIVE_OPTS = dict(maxord=5, dgmax=0.3, msbp=20, maxcor=3)
 #: output intervals of the first CVODES call after an event; each clean call doubles
 #: the length up to the chunk (an event discards the rest of a call)
 SHORT_CHUNK = 8
@@ -190,6 +193,9 @@ def _ct_setup(M, compensated):
         names = BASE_SIGNALS
         x0 = M.x0("x_base")
         labels = M.layouts["x_base"].labels()
+    if compensated:   # v'_nn, the jump unit's switching variable, is a signal too
+        sig = list(sig) + [_switching_function(M, x, t, labels)[0]]
+        names = names + ("v_dot_nn",)
     sigf = ca.Function("sig", [t, x], [ca.vertcat(*sig), ref])
     return x, t, ode, x0, labels, sigf, names
 
@@ -250,10 +256,36 @@ class _CtSolver:
     is free mode with the projection events only.
     """
 
-    def __init__(self, M, compensated, rtol, atol, n_chunk, max_steps=CT_MAX_STEPS, slide_h=SLIDE_H):
+    def __init__(self, M, compensated, rtol, atol, n_chunk, max_steps=CT_MAX_STEPS, slide_h=SLIDE_H,
+                 engine="auto"):
+        # the built parts (CasADi Functions, the compiled core) depend only on these and
+        # on the model, so they are kept with the model: a second run skips codegen
+        key = (compensated, rtol, atol, max_steps, slide_h, engine, NEWTON_COEFF, tuple(NATIVE_OPTS.items()))
+        cache = M.__dict__.setdefault("_ct_solver_cache", {})
+        if key not in cache:
+            self._build(M, compensated, rtol, atol, max_steps, slide_h, engine)
+            cache[key] = dict(self.__dict__)
+        self.__dict__.update(cache[key])
+        self.n_chunk = n_chunk
+        # the first interval alone: tau_pd(0) != 0 kicks v, a transient of > 4000 steps
+        self.sigma, self.sliding, self.armed, self.n_next = 1.0, False, True, 1
+        if compensated:
+            self.sigma = 1.0 if float(self.s_fun(self.x0, 0.0)[0]) >= 0 else -1.0
+        self.t_end, self.ylim = math.inf, math.inf
+        self._cont = False
+        self._native_seen = self.native.stats.copy() if self.native else None
+        self.stats = dict(engine="sundials-cvode" if self.native else "casadi-cvodes", nsteps=0, nfevals=0,
+                          njacevals=0, netfails=0, nncfails=0, cvodes_calls=0,
+                          failed_cvodes_calls=0, projection_events=0, jump_crossings=0,
+                          sliding_entries=0, sliding_exits=0, event_location_calls=0,
+                          surface_projection_max=0.0, split_segments=0,
+                          sliding_windows=[], fallback_intervals=0, lie_steps=0, lie_step_s=slide_h,
+                          fallback_windows=[])
+
+    def _build(self, M, compensated, rtol, atol, max_steps, slide_h, engine):
         x, t, ode, x0, labels, sigf, names = _ct_setup(M, compensated)
         self.x0, self.labels, self.sigf, self.names = x0, labels, sigf, names
-        self.n_chunk, self.jump = n_chunk, compensated
+        self.jump = compensated
         self.opts = dict(reltol=rtol, abstol=atol, disable_internal_warnings=True, nonlin_conv_coeff=NEWTON_COEFF)
         self.max_steps = max_steps
         bounds = _adaptive_bounds(M, labels)
@@ -301,6 +333,8 @@ class _CtSolver:
             self.onto_fun = ca.Function("onto", [x, t, target], [xn])
             self.err_weight = lambda v: rtol * np.abs(v) + atol
             self.a_fun = ca.Function("a_pm", [x, t], [a_p, a_m])
+        self.native = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("band"),
+                                        locals().get("a_p"), locals().get("a_m"), rtol, atol, engine)
         E = ca.SX(0, 1)
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
                                    [dt * ca.substitute(rhs, t, t_off + tau * dt), E, E, E],
@@ -309,16 +343,135 @@ class _CtSolver:
         self._lie = _lie_block(x, t, ode, slide_h, int(round(OUTPUT_DT / slide_h)),
                                self.box_idx, self.box_lo, self.box_hi)
         self.h_lie = slide_h
-        # the first interval alone: tau_pd(0) != 0 kicks v, a transient of > 4000 steps
-        self.sigma, self.sliding, self.armed, self.n_next = 1.0, False, True, 1
-        if compensated:
-            self.sigma = 1.0 if float(self.s_fun(x0, 0.0)[0]) >= 0 else -1.0
-        self.stats = dict(nsteps=0, nfevals=0, njacevals=0, netfails=0, nncfails=0, cvodes_calls=0,
-                          failed_cvodes_calls=0, projection_events=0, jump_crossings=0,
-                          sliding_entries=0, sliding_exits=0, event_location_calls=0,
-                          surface_projection_max=0.0, split_segments=0,
-                          sliding_windows=[], fallback_intervals=0, lie_steps=0, lie_step_s=slide_h,
-                          fallback_windows=[])
+
+    # -- native core
+    def _native_core(self, x, t, sigma, fields, s, band, a_p, a_m, rtol, atol, engine):
+        """The compiled CVODE core over the same fields (codegen.native_ct), or None.
+
+        engine "auto": native when SUNDIALS and gcc are there, else CasADi's CVODES
+        (a one-line note on stderr); "native": required; "casadi": never."""
+        if engine == "casadi":
+            return None
+        from piezoctl.codegen import native_ct
+        p = ca.vertcat(sigma)
+        box = ca.vertcat(*[c for i, k in enumerate(self.box_idx)
+                           for c in (x[int(k)] - self.box_lo[i], self.box_hi[i] - x[int(k)])])
+        modes = {0: (fields["free"], ca.vertcat(box, sigma * s, sigma * s + band, sigma * s - band)
+                     if self.jump else box)}
+        modes[1] = (fields["slide"], ca.vertcat(box, a_m, -a_p)) if self.jump else modes[0]
+        nbox2 = 2 * len(self.box_idx)
+        try:
+            so = native_ct.build(t, x, p, modes, nbox2, self.sigf)
+            return native_ct.NativeCt(so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF,
+                                      **NATIVE_OPTS)
+        except native_ct.NativeUnavailable as e:
+            if engine == "native":
+                raise
+            print(f"piezoctl simulate: native CVODE core unavailable ({e}); using CasADi's CVODES",
+                  file=sys.stderr)
+            return None
+
+    def _native_stats(self):
+        st = self.native.stats
+        d = st - self._native_seen
+        self._native_seen = st.copy()
+        for k, v in zip(("nsteps", "nfevals", "njacevals", "netfails", "nncfails", "cvodes_calls",
+                         "nlinsetups", "nniters"), d):
+            self.stats[k] = self.stats.get(k, 0) + int(v)
+
+    def _events_at(self, x, t):
+        """Events that hold at the start state (CVODE only finds sign changes), handled."""
+        for _ in range(MAX_EVENTS_PER_INTERVAL):
+            k, _, armed, kind = self._scan_one(x, t)
+            if k != 0:
+                self.armed = armed
+                return x
+            x = self._box_event(x) if kind == "box" else self._transition(x, t)
+        raise RuntimeError(f"more than {MAX_EVENTS_PER_INTERVAL} switching events at t = {t:.9g}")
+
+    def _advance_native(self, xk, tk, m):
+        """Outputs tk + OUTPUT_DT*[1..r] by the compiled core: one CVODE run to the first
+        event (CVODE's root finding on the indicators of _indicator, and the arm test of
+        _scan), the transition in Python, and on. An output interval the core cannot
+        finish is redone from its start by the CasADi path (_one), the mode restored."""
+        n = min(m, self.n_chunk)
+        rows, flags = [], []
+        x, t, j, n_ev = xk, tk, 1, 0
+        snap = (self.sigma, self.sliding, self.armed)     # the mode at the last output
+        while j <= n:
+            cont = self._cont
+            self._cont = False
+            try:
+                if not cont:
+                    x = self._events_at(x, t)
+            except RuntimeError:
+                X, status = np.zeros((0, x.size)), -1000
+            else:
+                X, status, t_ev, x_ev, which, self.armed = self.native.run(
+                    1 if self.sliding else 0, self.sigma, self.armed, cont, t, x,
+                    tk + j * OUTPUT_DT, OUTPUT_DT, n - j + 1, self.t_end, self.ylim)
+                self._native_stats()
+            if len(X):
+                X = self._clip_outputs(X)
+                rows.append(X)
+                flags.append(np.full(len(X), self.sliding))
+                j += len(X)
+                n_ev, snap = 0, (self.sigma, self.sliding, self.armed)
+                x, t = X[-1], tk + (j - 1) * OUTPUT_DT
+            if status == native_done:
+                self._cont = True
+                break
+            if status == native_bad:
+                break
+            if status == native_event and n_ev < MAX_EVENTS_PER_INTERVAL:
+                n_ev += 1
+                x, t = self._native_event(x_ev, t_ev, which)
+                continue
+            # a CVODE failure (or an event storm): this interval by the CasADi path
+            self.stats["failed_cvodes_calls"] += 1
+            self.sigma, self.sliding, self.armed = snap
+            x0, t0 = (rows[-1][-1], tk + (j - 1) * OUTPUT_DT) if rows else (xk, tk)
+            r1, f1 = self._one(x0, t0)
+            rows.append(r1)
+            flags.append(f1)
+            j += 1
+            n_ev, snap = 0, (self.sigma, self.sliding, self.armed)
+            x, t = r1[-1], t0 + OUTPUT_DT
+        return np.vstack(rows), np.concatenate(flags)
+
+    def _scan_one(self, x, t):
+        """_scan of the single row x at t, without building map Functions."""
+        k_box = 0 if np.min(np.minimum(x[self.box_idx] - self.box_lo, self.box_hi - x[self.box_idx])) < 0 else None
+        if k_box is not None:
+            return 0, 0, self.armed, "box"
+        if not self.jump:
+            return None, None, True, "mode"
+        if self.sliding:
+            a_p, a_m = (float(v) for v in self.a_fun(x, t))
+            return (0 if min(a_m, -a_p) < 0 else None), 0, self.armed, "mode"
+        s, b = (float(v) for v in self.s_fun(x, t))
+        g = self.sigma * s
+        armed = self.armed or g > b
+        return (0 if (g < 0 if armed else g < -b) else None), 0, armed, "mode"
+
+    def _clip_outputs(self, X):
+        """Outputs within CVODE's root-location tolerance before a bound crossing can lie
+        outside the box by ~|rate| x 1e-14 s; they are projected onto it (the largest move
+        is reported as output_clip_max), so no output lies outside its box."""
+        Z = X[:, self.box_idx]
+        C = np.clip(Z, self.box_lo, self.box_hi)
+        if np.any(C != Z):
+            self.stats["output_clip_max"] = max(self.stats.get("output_clip_max", 0.0), float(np.max(np.abs(C - Z))))
+            X = X.copy()
+            X[:, self.box_idx] = C
+        return X
+
+    def _native_event(self, x, t, which):
+        """Handle one located root (which: CVODE's root info) at (t, x)."""
+        nb = 2 * len(self.box_idx)
+        if np.any(which[:nb]):
+            return self._box_event(x), t
+        return self._transition(x, t), t
 
     # -- integration primitives
     def _integrator(self, mode, n, chunk):
@@ -490,6 +643,8 @@ class _CtSolver:
     # -- public
     def advance(self, xk, tk, m):
         """States at tk + OUTPUT_DT*[1..r], 1 <= r <= m, and the sliding flag at each."""
+        if self.native is not None:
+            return self._advance_native(xk, tk, m)
         n = min(self.n_next, m)
         slid = self.sliding
         if n > 1:
@@ -572,13 +727,14 @@ def _lie_block(x, t, ode, h, n, box_idx, lo, hi):
     return step.mapaccum("lie_block", n)
 
 
-def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=SLIDE_H):
+def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=SLIDE_H, engine="auto"):
     n_chunk = max(1, int(round(chunk / OUTPUT_DT)))
-    S = _CtSolver(M, compensated, rtol, atol, n_chunk, slide_h=slide_h)
+    S = _CtSolver(M, compensated, rtol, atol, n_chunk, slide_h=slide_h, engine=engine)
     x0, labels, sigf, names = S.x0, S.labels, S.sigf, S.names
     amp = M.cfg["reference"]["amplitude"]
     n_total = int(round(duration / OUTPUT_DT))
-    T, Xs, SL = [0.0], [x0], [S.sliding]
+    S.t_end, S.ylim = n_total * OUTPUT_DT, DIVERGENCE_Y_FACTOR * max(amp, 1e-12)
+    T, Xs, SL = [np.zeros(1)], [x0[None, :]], [np.array([S.sliding])]
     res = dict(diverged=False, t_diverged=None, solver_failed=False, solver_message="")
     xk, k = x0.copy(), 0
     w0 = time.perf_counter()
@@ -590,10 +746,10 @@ def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=
         tc = tk + OUTPUT_DT * np.arange(1, m + 1)
         bad = _diverged_index(Xc, amp)
         if bad is not None:
-            T += list(tc[:bad]); Xs += list(Xc[:bad]); SL += list(fl[:bad])
+            T.append(tc[:bad]); Xs.append(Xc[:bad]); SL.append(fl[:bad])
             res.update(diverged=True, t_diverged=float(tc[bad]))
             break
-        T += list(tc); Xs += list(Xc); SL += list(fl)
+        T.append(tc); Xs.append(Xc); SL.append(fl)
         xk, k = Xc[-1], k + m
         now = time.perf_counter()
         if now - last > 1.0 or k >= n_total:
@@ -602,8 +758,8 @@ def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=
                       f"{duration:g} s  cvodes steps={S.stats['nsteps']}  sliding entries="
                       f"{S.stats['sliding_entries']}  wall={now - w0:.1f} s", progress)
     wall = time.perf_counter() - w0
-    T, X = np.array(T), np.array(Xs)
-    sig, ref = _eval_signals(sigf, names, T, X)
+    T, X, SL = np.concatenate(T), np.vstack(Xs), np.concatenate(SL)
+    sig, ref = S.native.signals(T, X, names) if S.native else _eval_signals(sigf, names, T, X)
     stats = S.stats
     stats.update(rtol=rtol, atol=atol)
     if stats["sliding_windows"] and stats["sliding_windows"][-1][1] is None:
@@ -611,20 +767,9 @@ def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=
     stats["sliding_time_s"] = round(sum(b - a for a, b in stats["sliding_windows"]), 9)
     stats["fallback_time_s"] = stats["fallback_intervals"] * OUTPUT_DT
     if compensated:
-        sig["v_dot_nn"] = _v_dot_nn(M, X, sig, labels)
-        sig["sliding"] = np.array(SL, dtype=float)
+        sig["sliding"] = SL.astype(float)
     return Result("continuous", compensated, T, X, labels, sig, ref, wall_time=wall, stats=stats,
                   bounds=_adaptive_bounds(M, labels), cfg=M.cfg, **res)
-
-
-def _v_dot_nn(M, X, sig, labels):
-    """v'_nn (the jump unit's switching variable) at the outputs: the compensator block
-    with F_2_hat = 0 (compensator.v_dot_before_network), evaluated, not restated."""
-    C = M.layouts["p_ctrl"].unpack(M.p_ctrl)
-    comp = M.functions["compensator"].map(X.shape[0])
-    vd, _ = comp(X[:, labels.index("mu_hat")][None, :], float(C["k_b"]), sig["tau_pd"][None, :],
-                 X[:, labels.index("tau_hat")][None, :], sig["tau_pd_dot"][None, :], 0.0, sig["r_p"][None, :])
-    return np.array(vd).ravel()
 
 
 # ----------------------------------------------------------------------------- sampled
@@ -751,7 +896,7 @@ def ct_tolerances(cfg, compensated):
 
 def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, progress=sys.stderr,
              rtol=None, atol=None, chunk=1.0, model=None, measurement=None, decimate=None,
-             block=200, compile_c=True, slide_h=SLIDE_H):
+             block=200, compile_c=True, slide_h=SLIDE_H, engine="auto"):
     """Simulate the closed loop; returns a :class:`Result` (metrics: :func:`metrics`).
 
     loop="continuous": CVODES on closed_loop_ct / baseline_ct (compensated=False),
@@ -768,7 +913,7 @@ def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, pr
             raise ValueError("measurement model: sampled loop only (noise has no ODE meaning)")
         rtol_d, atol_d = ct_tolerances(cfg, compensated)
         return _simulate_ct(M, duration, compensated, rtol_d if rtol is None else rtol,
-                            atol_d if atol is None else atol, progress, chunk, slide_h)
+                            atol_d if atol is None else atol, progress, chunk, slide_h, engine)
     if loop == "sampled":
         if not compensated:
             raise ValueError("sampled loop: the firmware step is the compensated controller only")

@@ -1,0 +1,151 @@
+"""Host build of the continuous-loop simulator core: generated fields + SUNDIALS CVODE.
+
+The simulator (piezoctl.simulate) hands over, per mode, CasADi expressions in
+(t, x, p) for the right-hand side and the event indicators, and its output-signal
+Function. Here the (dense) Jacobians are formed, everything is emitted as C by
+CasADi's code generator, and compiled with
+templates/ct_cvode_driver.c against the system SUNDIALS (Debian libsundials-dev,
+CVODE 6.x) into a shared library, cached by the hash of the sources and the
+command, and driven through ctypes. Nothing here knows the equations: it compiles
+what it is given.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import tempfile
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+
+from piezoctl.codegen import host
+
+DRIVER = Path(__file__).with_name("templates") / "ct_cvode_driver.c"
+LIBS = ("-lsundials_cvode", "-lsundials_nvecserial", "-lsundials_sunmatrixdense", "-lm")
+#: -O1 for the generated fields: long straight-line code, where -O2 compiles several
+#: times longer (docs/performance.md); -O2 for the driver's LU loops
+OPT, DRIVER_OPT = "-O1", "-O2"
+NAMES = ("ct_f0", "ct_J0", "ct_g0", "ct_f1", "ct_J1", "ct_g1", "ct_sig")
+#: pz_ct_run status codes
+DONE, EVENT, BAD_OUTPUT = 0, 1, 2
+
+
+class NativeUnavailable(RuntimeError):
+    """The SUNDIALS headers/libraries or gcc are missing (the caller falls back)."""
+
+
+def functions(t, x, p, modes: dict, signals: ca.Function) -> tuple[dict, list]:
+    """ct_f<m>, ct_J<m> (dense), ct_g<m> for modes {0: (f, g), 1: (f, g)}, ct_sig, and the
+    elimination order of the LU: states by the nonzeros of their row and column in the
+    union of both Jacobian patterns, sparsest first (ties in state order)."""
+    funs, pattern = {}, np.zeros((x.numel(), x.numel()), bool)
+    for m, (f, g) in modes.items():
+        J = ca.jacobian(f, x)
+        pattern |= np.array(ca.DM(J.sparsity(), 1)) != 0
+        funs[f"ct_f{m}"] = ca.Function(f"ct_f{m}", [t, x, p], [f])
+        funs[f"ct_J{m}"] = ca.Function(f"ct_J{m}", [t, x, p], [ca.densify(J)])
+        funs[f"ct_g{m}"] = ca.Function(f"ct_g{m}", [t, x, p], [g])
+    funs["ct_sig"] = ca.Function("ct_sig", signals.sx_in(), signals(*signals.sx_in()))
+    order = np.argsort(pattern.sum(0) + pattern.sum(1), kind="stable")
+    return funs, [int(i) for i in order]
+
+
+def _emit(funs, perm, workdir: Path, nx: int, nbox2: int, ng: int) -> list[Path]:
+    cg = ca.CodeGenerator("ct_fields.c", dict(with_header=True))
+    for name in NAMES:
+        cg.add(funs[name])
+    cg.generate(str(workdir) + os.sep)
+    (workdir / "ct_config.h").write_text(
+        f"#define PZ_NX {nx}\n#define PZ_NBOX2 {nbox2}\n#define PZ_NG {ng}\n"
+        f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n"
+        f"static const int PZ_PERM[{nx}] = {{{', '.join(map(str, perm))}}};\n")
+    return [workdir / "ct_fields.c", workdir / "ct_config.h", workdir / "ct_fields.h"]
+
+
+def build(t, x, p, modes: dict, nbox2: int, signals: ca.Function) -> Path:
+    """Generate and compile the fields of *modes*, and *signals* ((t, x) -> (signals,
+    reference), evaluated over the outputs), with the driver; returns the cached .so."""
+    if not host.have(host.CC):
+        raise NativeUnavailable(f"{host.CC} not found")
+    inc = os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE")
+    if not Path(inc or "/usr/include", "cvode", "cvode.h").exists():
+        raise NativeUnavailable("SUNDIALS CVODE headers not found (Debian: apt-get install libsundials-dev)")
+    with tempfile.TemporaryDirectory(prefix="piezoctl-ct-") as d:
+        work = Path(d)
+        funs, perm = functions(t, x, p, modes, signals)
+        srcs = _emit(funs, perm, work, x.numel(), nbox2, int(modes[0][1].numel())) + [DRIVER]
+        base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", *([f"-I{inc}"] if inc else [])]
+        key = [c for c in base if c != f"-I{work}"] + [OPT, DRIVER_OPT, *LIBS]   # not the temp dir
+        h = hashlib.sha256(" ".join(key).encode())
+        for s in srcs:
+            h.update(s.read_bytes())
+        out = host.cache_dir() / f"libpiezo_ct-{h.hexdigest()[:16]}.so"
+        if out.exists():
+            return out
+        tmp = out.with_name(out.name + f".tmp{os.getpid()}")
+        try:
+            host.run([*base, OPT, "-c", work / "ct_fields.c", "-o", work / "fields.o"], "compile of ct_fields.c")
+            host.run([*base, DRIVER_OPT, "-Wall", "-Wextra", "-c", DRIVER, "-o", work / "driver.o"],
+                     "compile of ct_cvode_driver.c")
+            host.run([host.CC, "-shared", work / "fields.o", work / "driver.o", "-o", tmp, *LIBS],
+                     "link of the CVODE simulator core")
+        except host.BuildError as e:
+            raise NativeUnavailable(str(e).splitlines()[0]) from e
+        os.replace(tmp, out)
+        return out
+
+
+class NativeCt:
+    """One CVODE instance over the compiled fields (see ct_cvode_driver.c)."""
+
+    def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, maxord=5,
+                 dgmax=0.3, msbp=20, maxcor=3):
+        self.lib = ctypes.CDLL(str(so))
+        self.nx, self.nbox2 = nx, nbox2
+        L = self.lib
+        L.pz_ct_new.restype = ctypes.c_void_p
+        L.pz_ct_new.argtypes = [ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_long,
+                                ctypes.c_double, ctypes.c_int, ctypes.c_double, ctypes.c_long, ctypes.c_int]
+        L.pz_ct_free.argtypes = [ctypes.c_void_p]
+        dp, ip = np.ctypeslib.ndpointer(np.float64, flags="C"), np.ctypeslib.ndpointer(np.int32, flags="C")
+        lp = np.ctypeslib.ndpointer(np.int64, flags="C")
+        L.pz_ct_run.restype = ctypes.c_int
+        L.pz_ct_run.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_int,
+                                ctypes.c_double, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int,
+                                ctypes.c_double, ctypes.c_double, dp, dp, dp, ip, ip, ip, lp]
+        L.pz_ct_signals.restype = ctypes.c_int
+        L.pz_ct_signals.argtypes = [ctypes.c_void_p, ctypes.c_int, dp, dp, dp, dp]
+        self.nsig, self.nref = (int(ctypes.c_int.in_dll(L, n).value) for n in ("pz_nsig", "pz_nref"))
+        self.h = L.pz_ct_new(int(jump), rtol, atol, int(mxstep), nlscoef, int(maxord), dgmax, int(msbp),
+                             int(maxcor))
+        if not self.h:
+            raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
+        self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)
+        self._which, self._status = np.zeros(nbox2 + 2, np.int32), np.zeros(2, np.int32)
+        self.stats = np.zeros(8, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its
+
+    def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim):
+        """(X[k x nx], status, t_ev, x_ev, which, armed) of one pz_ct_run call."""
+        X = np.empty((nout, self.nx))
+        k = self.lib.pz_ct_run(self.h, int(mode), float(sigma), int(armed), int(cont), float(t0),
+                               np.ascontiguousarray(x0, dtype=float), float(t_first), float(dt), int(nout),
+                               float(t_stop), float(ylim), X, self._t_ev, self._x_ev, self._which,
+                               self._status[:1], self._status[1:], self.stats)
+        return (X[:k], int(self._status[0]), float(self._t_ev[0]), self._x_ev.copy(), self._which.copy(),
+                bool(self._status[1]))
+
+    def signals(self, T, X, names):
+        """({name: column}, reference rows) of the signal function at every output."""
+        n = len(T)
+        S, R = np.empty((n, self.nsig)), np.empty((n, self.nref))
+        if self.lib.pz_ct_signals(self.h, n, np.ascontiguousarray(T, dtype=float),
+                                  np.ascontiguousarray(X, dtype=float), S, R):
+            raise RuntimeError("pz_ct_signals: evaluation failed")
+        return {k: S[:, i] for i, k in enumerate(names)}, R
+
+    def __del__(self):
+        h, self.h = getattr(self, "h", None), None
+        if h:
+            self.lib.pz_ct_free(h)
