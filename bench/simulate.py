@@ -2,7 +2,9 @@
 
     python bench/simulate.py [--duration S] [--comp-duration S] [--no-comp]
 
-Two loops, each run by piezoctl.simulate.simulate and by SciPy solve_ivp:
+Two loops, each run by piezoctl.simulate.simulate (its compiled SUNDIALS CVODE core
+where libsundials-dev is installed, else CasADi's CVODES; the engine is printed) and
+by SciPy solve_ivp:
 
 * the "without compensator" loop (symbolic/closed_loop.py baseline_rhs): plant (18) +
   Duhem (1) + theta_p_hat adaptation (45), v = tau_pd (44); the paper scenario, 0-20 s.
@@ -46,10 +48,17 @@ SLACK = 1.25
 REPEAT = 3
 #: output grid of piezoctl's continuous loop (simulate.OUTPUT_DT)
 OUTPUT_DT = 1e-3
-#: tolerance ladders (rtol; atol = rtol/100, as piezoctl's per-loop defaults)
-PIEZO_RTOLS = (1e-8, 1e-9, 1e-10, 1e-11, 1e-12)
-SCIPY_RTOLS = (1e-6, 1e-7, 1e-8, 1e-9, 1e-10)
-COMP_PIEZO_RTOLS = (1e-10, 1e-11, 1e-12)
+#: tolerance ladders (rtol; atol = rtol/100, as piezoctl's per-loop defaults), in half
+#: decades for both solvers: the matched pair is the fastest run within the target, so
+#: a coarser ladder would charge either solver for up to 10x more accuracy than asked
+def _ladder_rtols(hi, lo):
+    k0, k1 = round(2 * np.log10(hi)), round(2 * np.log10(lo))
+    return tuple(float(f"{10 ** (k / 2):.3g}") for k in range(k0, k1 - 1, -1))
+
+
+PIEZO_RTOLS = _ladder_rtols(1e-8, 1e-12)
+SCIPY_RTOLS = _ladder_rtols(1e-6, 1e-10)
+COMP_PIEZO_RTOLS = _ladder_rtols(1e-8, 1e-12)
 
 
 # ----------------------------------------------------------------------------- SciPy baseline
@@ -331,7 +340,8 @@ def run_scipy_comp(P, duration, rtol, atol, method="BDF"):
 
 # ----------------------------------------------------------------------------- piezoctl side
 def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False):
-    """(t, y, wall, nsteps): the timed call is piezoctl.simulate.simulate (model built once)."""
+    """(t, y, wall, nsteps): the timed call is piezoctl.simulate.simulate (model built once;
+    its compiled core is built on the first call and kept with the model)."""
     from piezoctl.simulate import simulate
     w = time.perf_counter()
     r = simulate(cfg, compensated=compensated, duration=duration, progress=None, rtol=rtol, atol=atol, model=M)
@@ -361,10 +371,10 @@ def _ladder(name, rtols, run, t_ref, y_ref):
         try:
             t, y, w, n = run(rtol)
         except RuntimeError as e:  # e.g. BDF "step size less than spacing": recorded, not fatal
-            print(f"{name:9s} rtol {rtol:.0e}: failed ({e})", flush=True)
+            print(f"{name:9s} rtol {rtol:.3g}: failed ({e})", flush=True)
             continue
         rows.append(dict(rtol=rtol, wall=w, err=_err(t, y, t_ref, y_ref), y=y))
-        print(f"{name:9s} rtol {rtol:.0e}: wall {w:7.2f} s  max|y-y_ref| {rows[-1]['err']:.2e}  {n}", flush=True)
+        print(f"{name:9s} rtol {rtol:.3g}: wall {w:7.2f} s  max|y-y_ref| {rows[-1]['err']:.2e}  {n}", flush=True)
     return rows
 
 
@@ -374,8 +384,8 @@ def _compare(name, pz, sp, unc, rerun_pz, rerun_sp, duration):
     p, s = _pick(pz, target), _pick(sp, target)
     p["wall"] = min([p["wall"]] + [rerun_pz(p["rtol"])[2] for _ in range(REPEAT - 1)])
     s["wall"] = min([s["wall"]] + [rerun_sp(s["rtol"])[2] for _ in range(REPEAT - 1)])
-    print(f"\n[{name}] matched accuracy (max|y - y_ref| <= {target:.1e}): piezoctl rtol {p['rtol']:.0e} "
-          f"(err {p['err']:.2e}, best of {REPEAT} {p['wall']:.2f} s) vs scipy BDF rtol {s['rtol']:.0e} "
+    print(f"\n[{name}] matched accuracy (max|y - y_ref| <= {target:.1e}): piezoctl rtol {p['rtol']:.3g} "
+          f"(err {p['err']:.2e}, best of {REPEAT} {p['wall']:.3f} s) vs scipy BDF rtol {s['rtol']:.3g} "
           f"(err {s['err']:.2e}, best of {REPEAT} {s['wall']:.2f} s)")
     print(f"[{name}] max |y_piezoctl - y_scipy| = {np.max(np.abs(p['y'] - s['y'])):.2e}")
     ratio = s["wall"] / p["wall"]
@@ -396,6 +406,7 @@ def main(argv=None):
     M = piezoctl.build_model(cfg)
     P = default_params()
     print(f"host: {os.cpu_count()} cores, {os.uname().machine}, load average {os.getloadavg()[0]:.2f}")
+    cold(cfg, M, a.duration)
 
     # ---- baseline loop
     print(f"\n== baseline loop, 0-{a.duration:g} s ==")
@@ -441,9 +452,35 @@ def main(argv=None):
     return 0
 
 
+def cold(cfg, M, duration):
+    """The first call of each loop in this process, with an empty build cache: CasADi
+    codegen + gcc + the run (what a user's first `piezoctl simulate` pays), then warm."""
+    import tempfile
+    from piezoctl.simulate import ct_tolerances
+    with tempfile.TemporaryDirectory() as d:
+        old = os.environ.get("PIEZOCTL_BUILD_CACHE")
+        os.environ["PIEZOCTL_BUILD_CACHE"] = d
+        try:
+            for comp in (False, True):
+                r, at = ct_tolerances(cfg, comp)
+                w_cold = run_piezoctl(cfg, M, duration, r, at, comp)[2]
+                t, y, w_warm, n = run_piezoctl(cfg, M, duration, r, at, comp)
+                from piezoctl.simulate import simulate
+                eng = simulate(cfg, compensated=comp, duration=0.01, progress=None, rtol=r, atol=at,
+                               model=M).stats["engine"]
+                print(f"[{'compensated' if comp else 'baseline'}] 0-{duration:g} s at the default rtol {r:.0e}, "
+                      f"engine {eng}: cold (codegen + gcc + run) {w_cold:.2f} s, warm {w_warm:.2f} s, "
+                      f"{n} steps")
+        finally:
+            if old is None:
+                os.environ.pop("PIEZOCTL_BUILD_CACHE")
+            else:
+                os.environ["PIEZOCTL_BUILD_CACHE"] = old
+
+
 def _pz(cfg, M, duration, rtol, compensated=False):
     t, y, w, n = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated)
-    return t, y, w, f"cvodes steps {n}"
+    return t, y, w, f"cvode steps {n}"
 
 
 def _sp(P, duration, rtol, compensated=False):

@@ -36,31 +36,25 @@ class NativeUnavailable(RuntimeError):
     """The SUNDIALS headers/libraries or gcc are missing (the caller falls back)."""
 
 
-def functions(t, x, p, modes: dict, signals: ca.Function) -> tuple[dict, list]:
-    """ct_f<m>, ct_J<m> (dense), ct_g<m> for modes {0: (f, g), 1: (f, g)}, ct_sig, and the
-    elimination order of the LU: states by the nonzeros of their row and column in the
-    union of both Jacobian patterns, sparsest first (ties in state order)."""
-    funs, pattern = {}, np.zeros((x.numel(), x.numel()), bool)
+def functions(t, x, p, modes: dict, signals: ca.Function) -> dict:
+    """ct_f<m>, ct_J<m> (dense), ct_g<m> for modes {0: (f, g), 1: (f, g)}, and ct_sig."""
+    funs = {}
     for m, (f, g) in modes.items():
-        J = ca.jacobian(f, x)
-        pattern |= np.array(ca.DM(J.sparsity(), 1)) != 0
         funs[f"ct_f{m}"] = ca.Function(f"ct_f{m}", [t, x, p], [f])
-        funs[f"ct_J{m}"] = ca.Function(f"ct_J{m}", [t, x, p], [ca.densify(J)])
+        funs[f"ct_J{m}"] = ca.Function(f"ct_J{m}", [t, x, p], [ca.densify(ca.jacobian(f, x))])
         funs[f"ct_g{m}"] = ca.Function(f"ct_g{m}", [t, x, p], [g])
     funs["ct_sig"] = ca.Function("ct_sig", signals.sx_in(), signals(*signals.sx_in()))
-    order = np.argsort(pattern.sum(0) + pattern.sum(1), kind="stable")
-    return funs, [int(i) for i in order]
+    return funs
 
 
-def _emit(funs, perm, workdir: Path, nx: int, nbox2: int, ng: int) -> list[Path]:
+def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int) -> list[Path]:
     cg = ca.CodeGenerator("ct_fields.c", dict(with_header=True))
     for name in NAMES:
         cg.add(funs[name])
     cg.generate(str(workdir) + os.sep)
     (workdir / "ct_config.h").write_text(
         f"#define PZ_NX {nx}\n#define PZ_NBOX2 {nbox2}\n#define PZ_NG {ng}\n"
-        f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n"
-        f"static const int PZ_PERM[{nx}] = {{{', '.join(map(str, perm))}}};\n")
+        f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n")
     return [workdir / "ct_fields.c", workdir / "ct_config.h", workdir / "ct_fields.h"]
 
 
@@ -74,8 +68,8 @@ def build(t, x, p, modes: dict, nbox2: int, signals: ca.Function) -> Path:
         raise NativeUnavailable("SUNDIALS CVODE headers not found (Debian: apt-get install libsundials-dev)")
     with tempfile.TemporaryDirectory(prefix="piezoctl-ct-") as d:
         work = Path(d)
-        funs, perm = functions(t, x, p, modes, signals)
-        srcs = _emit(funs, perm, work, x.numel(), nbox2, int(modes[0][1].numel())) + [DRIVER]
+        funs = functions(t, x, p, modes, signals)
+        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel())) + [DRIVER]
         base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", *([f"-I{inc}"] if inc else [])]
         key = [c for c in base if c != f"-I{work}"] + [OPT, DRIVER_OPT, *LIBS]   # not the temp dir
         h = hashlib.sha256(" ".join(key).encode())

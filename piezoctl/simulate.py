@@ -50,10 +50,11 @@ DIVERGENCE_Y_FACTOR = 100.0
 #: output sample spacing of the continuous loop (s); 1 ms resolves the 0.1 Hz
 #: reference (and its error) at 10^4 points per period.
 OUTPUT_DT = 1e-3
-#: per-loop CVODES tolerances (rtol, atol): the loosest at which 10x and 100x tighter
-#: tolerances change y(t) by < 1e-6 in max norm over the 20 s scenario, measured
-#: (docs/reproduction.md, "Convergence"); test_simulate checks the factor-10 step
-CT_TOLERANCES = {"compensated": (1e-11, 1e-13), "baseline": (1e-12, 1e-14)}
+#: per-loop CVODE tolerances (rtol, atol): the loosest at which 10x and 100x tighter
+#: tolerances change y(t) by < 1e-6 in max norm over the 20 s scenario with the same
+#: sequence of mode changes, measured (docs/reproduction.md, "Convergence");
+#: test_simulate checks the factor-10 step
+CT_TOLERANCES = {"compensated": (1e-11, 1e-13), "baseline": (1e-11, 1e-13)}
 #: CVODES step budget per output of a segment (one output interval or less). Measured at
 #: CT_TOLERANCES, each 1-ms interval integrated alone from a restart: at most 1605 steps
 #: (compensated, t = 2.498 s, a fast transient where v moves by ~0.6) and 1864 (baseline,
@@ -63,13 +64,14 @@ CT_MAX_STEPS = 10_000
 #: integrates the one-sided extension, which can be stiff far beyond the surface; it
 #: gives up early and the interval with the event is redone alone (2x the measured max)
 CHUNK_MAX_STEPS = 4_000
-#: CVODES nonlin_conv_coeff (its default, 0.1): the Newton iteration stops when its
-#: correction is below this fraction of the local error test. Measured, not adopted:
-#: 1e-3 makes the baseline 100x more accurate at rtol 1e-10 (2.3e-7 instead of 1.7e-5
-#: against the reference) at the same cost; CT_TOLERANCES are measured at 0.1
-NEWTON_COEFF = 0.1
-#: further CVODE settings of the compiled core (codegen.native_ct.NativeCt)
-NATIVE_OPTS = dict(maxord=5, dgmax=0.3, msbp=20, maxcor=3)
+#: CVODE nonlin_conv_coeff (default 0.1): the Newton iteration stops when its
+#: correction is below this fraction of the local error test. At 0.1 the unconverged
+#: Newton error dominates here: 1e-3 is ~10x more accurate at the same rtol and cost
+#: (compensated [0, 5] s, rtol 1e-10: 3.2e-8 against 7.3e-7; docs/performance.md)
+NEWTON_COEFF = 1e-3
+#: further CVODE settings of the compiled core (codegen.native_ct.NativeCt); maxcor 5
+#: (default 3): with the tighter Newton test, fewer convergence failures (142 vs 187)
+NATIVE_OPTS = dict(maxord=5, dgmax=0.3, msbp=20, maxcor=5)
 #: output intervals of the first CVODES call after an event; each clean call doubles
 #: the length up to the chunk (an event discards the rest of a call)
 SHORT_CHUNK = 8
@@ -353,7 +355,12 @@ class _CtSolver:
         if engine == "casadi":
             return None
         from piezoctl.codegen import native_ct
-        p = ca.vertcat(sigma)
+        # the tolerances enter only the band of the crossing test; as parameters, one
+        # compiled core serves every tolerance
+        rt, at = ca.SX.sym("rtol"), ca.SX.sym("atol")
+        p = ca.vertcat(sigma, rt, at)
+        if self.jump:
+            band = ca.sqrt(float(x.numel())) * ca.norm_2(ca.jacobian(s, x).T * (rt * ca.fabs(x) + at))
         box = ca.vertcat(*[c for i, k in enumerate(self.box_idx)
                            for c in (x[int(k)] - self.box_lo[i], self.box_hi[i] - x[int(k)])])
         modes = {0: (fields["free"], ca.vertcat(box, sigma * s, sigma * s + band, sigma * s - band)

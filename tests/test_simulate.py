@@ -9,6 +9,7 @@ continuous loop locates every bound crossing and projects the state onto the box
 import copy
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -53,7 +54,7 @@ def _clean(r):
 
 def test_continuous_converges_in_tolerance(paper_20s, tight_20s):
     """Compensated loop, 0-20 s, through all its sliding episodes: rtol/atol 1e-11/1e-13 ->
-    1e-12/1e-14 changes y by < 1e-6 (measured 1.1e-7)."""
+    1e-12/1e-14 changes y by < 1e-6 (measured 2.8e-8), with the same mode changes."""
     a, b = paper_20s[0], tight_20s[0]
     assert _clean(a) and _clean(b)
     assert a.stats["sliding_entries"] > 0 and b.stats["sliding_entries"] == a.stats["sliding_entries"]
@@ -61,8 +62,8 @@ def test_continuous_converges_in_tolerance(paper_20s, tight_20s):
 
 
 def test_baseline_converges_in_tolerance(paper_20s, tight_20s):
-    """Baseline loop, 0-20 s: rtol/atol 1e-12/1e-14 -> 1e-13/1e-15 changes y by < 1e-6
-    (measured 1.2e-7; at the old default 1e-8 the change was 1.9e-3)."""
+    """Baseline loop, 0-20 s: rtol/atol 1e-11/1e-13 -> 1e-12/1e-14 changes y by < 1e-6
+    (measured 4.1e-8; at rtol 1e-10 the change is 3.6e-6, at the old default 1e-8 1.9e-3)."""
     a, b = paper_20s[1], tight_20s[1]
     assert _clean(a) and _clean(b)
     assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
@@ -219,3 +220,60 @@ def test_compensator_does_not_beat_baseline_period2(paper_20s):
     comp, base = paper_20s
     ratio = sim.rms_ratio(comp, base)
     assert len(ratio) == 1 and ratio[0] > 1.0
+
+
+# ----------------------------------------------------------------------------- engines
+HAVE_SUNDIALS = os.path.exists("/usr/include/cvode/cvode.h") or bool(os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE"))
+
+
+def test_native_engine_is_used_where_sundials_is_installed(paper_20s):
+    """CI installs libsundials-dev: the compiled core must be what ran, not the fallback."""
+    if not HAVE_SUNDIALS:
+        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    assert all(r.stats["engine"] == "sundials-cvode" for r in paper_20s)
+
+
+def test_engines_agree(cfg, model):
+    """The compiled core and CasADi's CVODES integrate the same generated fields: over
+    [0, 3] s (the initial transient, projection events and a crossing of v'_nn = 0) they
+    agree to the convergence criterion, 1e-6, with the same events."""
+    if not HAVE_SUNDIALS:
+        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    a = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="native")
+    b = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="casadi")
+    assert (a.stats["engine"], b.stats["engine"]) == ("sundials-cvode", "casadi-cvodes")
+    assert a.stats["jump_crossings"] == b.stats["jump_crossings"] >= 1
+    assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
+    for k in ("v_dot_nn", "e_2", "tau_pd"):
+        assert np.allclose(a.signals[k], b.signals[k], rtol=0, atol=1e-3 * max(1.0, np.max(np.abs(b.signals[k]))))
+
+
+def test_missing_sundials_falls_back_with_a_note(cfg, model, monkeypatch, capsys):
+    from piezoctl.codegen import native_ct
+
+    def unavailable(*a, **k):
+        raise native_ct.NativeUnavailable("test: no SUNDIALS")
+
+    monkeypatch.setattr(native_ct, "build", unavailable)
+    # a tolerance no other test uses, so the solver is built here, not taken from the cache
+    r = sim.simulate(cfg, model=model, progress=None, duration=0.05, rtol=3e-11, atol=3e-13)
+    assert r.stats["engine"] == "casadi-cvodes" and not r.solver_failed
+    assert "native CVODE core unavailable (test: no SUNDIALS)" in capsys.readouterr().err
+    with pytest.raises(native_ct.NativeUnavailable):
+        sim.simulate(cfg, model=model, progress=None, duration=0.05, rtol=4e-11, atol=4e-13, engine="native")
+
+
+def test_native_failure_is_redone_by_the_casadi_path(cfg, model):
+    """A CVODE failure in the compiled core (here: a 20-step budget, far below the first
+    transient's need) redoes that output interval by the CasADi path, and then by the
+    projected LIE fallback; the rows stay finite and in the box, and it is counted."""
+    if not HAVE_SUNDIALS:
+        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    r, a = sim.ct_tolerances(cfg, True)
+    S = sim._CtSolver(model, True, r, a, 5, max_steps=20)
+    assert S.native is not None
+    X, fl = S.advance(S.x0, 0.0, 5)
+    assert X.shape == (5, S.x0.size) and np.all(np.isfinite(X))
+    Z = X[:, S.box_idx]
+    assert np.all((Z >= S.box_lo) & (Z <= S.box_hi))
+    assert S.stats["failed_cvodes_calls"] >= 1 and S.stats["fallback_intervals"] >= 1

@@ -5,7 +5,7 @@
  *
  * Two modes (0 = free, 1 = sliding), each with ct_f<m>(t, x, p) -> f,
  * ct_J<m>(t, x, p) -> dense df/dx (column-major, as SUNDIALS' dense matrix) and
- * ct_g<m>(t, x, p) -> event indicators; p = [sigma]. The root vector CVODE sees
+ * ct_g<m>(t, x, p) -> event indicators; p = [sigma, rtol, atol]. The root vector CVODE sees
  * has PZ_NBOX2 box indicators (x - lo, hi - x; an event when one turns negative),
  * then two mode indicators: free, armed: [sigma*s, 1]; free, disarmed:
  * [sigma*s + band, sigma*s - band] (the second an "arm" event when it turns
@@ -39,7 +39,7 @@ typedef struct {
     SUNMatrix A;
     SUNLinearSolver LS;
     int mode, armed, jump;
-    double p[1];
+    double p[3]; /* sigma, rtol, atol */
     double *gbuf;
     const casadi_real **arg;
     casadi_real **res;
@@ -91,18 +91,14 @@ static int roots(double t, N_Vector y, double *gout, void *ud)
     return 0;
 }
 
-/* ---- the linear solver: dense LU with partial pivoting, skipping zero entries,
- * on the symmetric permutation PZ_PERM of I - gamma*J (sparsest states first).
- * The matrix is an arrow here (the network weights couple only to a few dense rows
- * and columns); eliminated first, the sparse states leave the dense block to the
- * end, and the right-looking update skips every column whose pivot-row entry is
- * zero, and every zero of the right-hand side: the factors of a dense LU with
- * partial pivoting (exact zeros contribute nothing), at a fraction of the work.
- * SUNDIALS' own dense and KLU solvers measured slower here (docs/performance.md). */
+/* ---- the linear solver: dense LU with partial pivoting, in place, skipping zeros.
+ * The right-looking update skips every column whose pivot-row entry is zero, and the
+ * substitutions every zero of the right-hand side: the factors of a dense LU with
+ * partial pivoting (exact zeros contribute nothing), with less work where I - gamma*J
+ * has zero rows (projected states at a bound) and inactive network units. SUNDIALS'
+ * own dense solver and KLU measured slower here (docs/performance.md). */
 typedef struct {
     sunindextype piv[PZ_NX];
-    double lu[PZ_NX * PZ_NX];
-    double x[PZ_NX];
 } lu_content;
 
 static SUNLinearSolver_Type lu_type(SUNLinearSolver S)
@@ -119,14 +115,9 @@ static SUNLinearSolver_ID lu_id(SUNLinearSolver S)
 
 static int lu_setup(SUNLinearSolver S, SUNMatrix M)
 {
-    lu_content *c = (lu_content *)S->content;
-    sunindextype *piv = c->piv;
-    const double *m = SM_DATA_D(M);
-    double *a = c->lu;
+    sunindextype *piv = ((lu_content *)S->content)->piv;
+    double *a = SM_DATA_D(M);
     int i, j, k, p;
-    for (j = 0; j < PZ_NX; j++)
-        for (i = 0; i < PZ_NX; i++)
-            a[(size_t)j * PZ_NX + i] = m[(size_t)PZ_PERM[j] * PZ_NX + PZ_PERM[i]];
     for (k = 0; k < PZ_NX; k++) {
         double *ak = a + (size_t)k * PZ_NX, amax = 0.0;
         p = k;
@@ -162,15 +153,13 @@ static int lu_setup(SUNLinearSolver S, SUNMatrix M)
 
 static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, double tol)
 {
-    lu_content *c = (lu_content *)S->content;
-    const sunindextype *piv = c->piv;
-    const double *a = c->lu, *b = N_VGetArrayPointer(bv);
-    double *x = c->x, *out = N_VGetArrayPointer(xv);
+    const sunindextype *piv = ((lu_content *)S->content)->piv;
+    const double *a = SM_DATA_D(M);
+    double *x = N_VGetArrayPointer(xv);
     int i, k;
-    (void)M;
     (void)tol;
-    for (i = 0; i < PZ_NX; i++)
-        x[i] = b[PZ_PERM[i]];
+    if (xv != bv)
+        memcpy(x, N_VGetArrayPointer(bv), sizeof(double) * PZ_NX);
     for (k = 0; k < PZ_NX; k++) /* P b: the rows were swapped whole, L's part included */
         if (piv[k] != k) {
             double tmp = x[k];
@@ -189,8 +178,6 @@ static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, do
             for (i = 0; i < k; i++)
                 x[i] -= a[(size_t)k * PZ_NX + i] * xk;
     }
-    for (i = 0; i < PZ_NX; i++)
-        out[PZ_PERM[i]] = x[i];
     return SUNLS_SUCCESS;
 }
 
@@ -275,6 +262,8 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
     h->w = (casadi_real *)calloc((size_t)sz[3] + 1, sizeof(casadi_real));
     h->gbuf = (double *)calloc(PZ_NG, sizeof(double));
     h->jump = jump;
+    h->p[1] = rtol;
+    h->p[2] = atol;
     if (!h->arg || !h->res || !h->iw || !h->w || !h->gbuf || SUNContext_Create(NULL, &h->ctx)) {
         pz_ct_free(h);
         return NULL;
