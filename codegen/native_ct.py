@@ -86,7 +86,9 @@ def build(t, x, p, modes: dict, nbox2: int, signals: ca.Function) -> Path:
             host.run([host.CC, "-shared", work / "fields.o", work / "driver.o", "-o", tmp, *LIBS],
                      "link of the CVODE simulator core")
         except host.BuildError as e:
-            raise NativeUnavailable(str(e).splitlines()[0]) from e
+            lines = str(e).splitlines()
+            why = next((ln.strip() for ln in lines if "error" in ln or "warning" in ln), "")
+            raise NativeUnavailable(lines[0].split(":")[0] + (f": {why}" if why else "")) from e
         os.replace(tmp, out)
         return out
 

@@ -5,12 +5,17 @@ Two loops, both assembled only from ``piezoctl.symbolic`` functions:
 continuous (default)
     ``closed_loop_ct`` (compensated) or ``baseline_ct`` ("without compensator":
     the same adaptive controller (44)-(45) with v = tau_pd, no observer, no
-    network), integrated by CVODES (BDF, Newton with the exact CasADi Jacobian)
-    on a hybrid formulation (_CtSolver): the jump unit's switching surface
+    network), integrated by CVODE (BDF, Newton with the exact Jacobian) on a
+    hybrid formulation (_CtSolver): the jump unit's switching surface
     v'_nn = 0 is handled as a Filippov system (one-sided fields, a sliding
     mode, located switching events) and the projection bounds as located
     events that project the state onto the box. Tolerances per loop
     (CT_TOLERANCES), chosen so that tighter ones change y by < 1e-6.
+    Engines: the compiled core (codegen.native_ct: the fields, Jacobians, event
+    indicators and signals generated to C and run by SUNDIALS CVODE with root
+    finding), or, without SUNDIALS/gcc, CasADi's CVODES on the same expressions,
+    with events found on the output grid. The first also hands an output
+    interval it cannot finish to the second.
     It is the paper's loop and does not depend on Ts, which is why it is the
     default: the paper's figures come from a continuous-time design. The loop
     is stiff (eigenvalues to ~-1.7e6 rad/s next to ~0.1 rad/s), hence an
@@ -227,7 +232,7 @@ def _switching_function(M, x, t, labels):
 
 
 class _CtSolver:
-    """CVODES on a hybrid (Filippov) formulation of the continuous loop, with events.
+    """CVODE on a hybrid (Filippov) formulation of the continuous loop, with events.
 
     The compensated loop's right-hand side f jumps where s = v'_nn changes sign (the
     k = 0 jump unit, a unit step in s), and every projected rate (theta_p_hat, mu_hat,
@@ -241,15 +246,18 @@ class _CtSolver:
       tau_hat column of the Jacobian). CVODES never steps over the jump.
     * sliding mode: Filippov's convex combination f_- + lambda*(f_+ - f_-), lambda
       from ds/dt = 0 (a_+- = ds/dt along f_+-; Baumgarte term -SLIDE_KAPPA*s).
-    * events are detected on the output grid (or a segment's LOC_GRID points) and
-      located by re-integrating ever smaller brackets, LOC_GRID points per CVODES call,
-      to EVENT_T_TOL: in free mode sigma*s < 0, a crossing (sliding if the far side's
+    * events (compiled core: CVODE's root finding on the same indicators, located to
+      its root tolerance; CasADi engine:) are detected on the output grid (or a
+      segment's LOC_GRID points) and located by re-integrating ever smaller brackets,
+      LOC_GRID points per CVODES call, to EVENT_T_TOL: in free mode sigma*s < 0, a
+      crossing (sliding if the far side's
       field points back, sigma*a_-sigma > 0, else the side changes); in sliding
       min(a_-, -a_+) < 0, an exit to the side whose field turned away; in both a
       projected state outside its box, where the state is projected onto the box
       (symbolic.projection.clip, bounds from p_ctrl) and CVODES restarts from it.
       No output, and no state CVODES continues from, lies outside the box.
-    * fallback: an output interval CVODES cannot finish (CT_MAX_STEPS per output, after
+    * fallback: an output interval the compiled core cannot finish is redone by the
+      CasADi engine; one that cannot finish (CT_MAX_STEPS per output, after
       MAX_SPLIT_DEPTH halvings; not needed in the default scenario) is done by projected
       linearly implicit Euler on f itself, and reported.
 

@@ -226,10 +226,19 @@ def test_compensator_does_not_beat_baseline_period2(paper_20s):
 HAVE_SUNDIALS = os.path.exists("/usr/include/cvode/cvode.h") or bool(os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE"))
 
 
+def _require_sundials():
+    """Skip without SUNDIALS, naming the package; fail under CI=true (.ci/run installs it)."""
+    if HAVE_SUNDIALS:
+        return
+    msg = "SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)"
+    if os.environ.get("CI", "").lower() == "true":
+        pytest.fail(msg)
+    pytest.skip(msg)
+
+
 def test_native_engine_is_used_where_sundials_is_installed(paper_20s):
     """CI installs libsundials-dev: the compiled core must be what ran, not the fallback."""
-    if not HAVE_SUNDIALS:
-        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    _require_sundials()
     assert all(r.stats["engine"] == "sundials-cvode" for r in paper_20s)
 
 
@@ -237,8 +246,7 @@ def test_engines_agree(cfg, model):
     """The compiled core and CasADi's CVODES integrate the same generated fields: over
     [0, 3] s (the initial transient, projection events and a crossing of v'_nn = 0) they
     agree to the convergence criterion, 1e-6, with the same events."""
-    if not HAVE_SUNDIALS:
-        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    _require_sundials()
     a = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="native")
     b = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="casadi")
     assert (a.stats["engine"], b.stats["engine"]) == ("sundials-cvode", "casadi-cvodes")
@@ -267,8 +275,7 @@ def test_native_failure_is_redone_by_the_casadi_path(cfg, model):
     """A CVODE failure in the compiled core (here: a 20-step budget, far below the first
     transient's need) redoes that output interval by the CasADi path, and then by the
     projected LIE fallback; the rows stay finite and in the box, and it is counted."""
-    if not HAVE_SUNDIALS:
-        pytest.skip("SUNDIALS CVODE headers not installed (apt-get install libsundials-dev)")
+    _require_sundials()
     r, a = sim.ct_tolerances(cfg, True)
     S = sim._CtSolver(model, True, r, a, 5, max_steps=20)
     assert S.native is not None
