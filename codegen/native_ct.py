@@ -1,8 +1,9 @@
 """Host build of the continuous-loop simulator core: generated fields + SUNDIALS CVODE.
 
 The simulator (piezoctl.simulate) hands over, per mode, CasADi expressions in
-(t, x, p) for the right-hand side and the event indicators, and its output-signal
-Function. Here the (dense) Jacobians are formed, everything is emitted as C by
+(t, x, p) for the right-hand side and the event indicators, and its output signals.
+p holds every number that may change between runs (the mode's side, the tolerances,
+the model's parameters), so one build serves every config of the same structure. Here the (dense) Jacobians are formed, everything is emitted as C by
 CasADi's code generator, and compiled with
 templates/ct_cvode_driver.c against the system SUNDIALS (Debian libsundials-dev,
 CVODE 6.x) into a shared library, cached by the hash of the sources and the
@@ -36,14 +37,15 @@ class NativeUnavailable(RuntimeError):
     """The SUNDIALS headers/libraries or gcc are missing (the caller falls back)."""
 
 
-def functions(t, x, p, modes: dict, signals: ca.Function) -> dict:
-    """ct_f<m>, ct_J<m> (dense), ct_g<m> for modes {0: (f, g), 1: (f, g)}, and ct_sig."""
+def functions(t, x, p, modes: dict, signals) -> dict:
+    """ct_f<m>, ct_J<m> (dense), ct_g<m> for modes {0: (f, g), 1: (f, g)}, and ct_sig
+    (signals = (signal expr, reference expr))."""
     funs = {}
     for m, (f, g) in modes.items():
         funs[f"ct_f{m}"] = ca.Function(f"ct_f{m}", [t, x, p], [f])
         funs[f"ct_J{m}"] = ca.Function(f"ct_J{m}", [t, x, p], [ca.densify(ca.jacobian(f, x))])
         funs[f"ct_g{m}"] = ca.Function(f"ct_g{m}", [t, x, p], [g])
-    funs["ct_sig"] = ca.Function("ct_sig", signals.sx_in(), signals(*signals.sx_in()))
+    funs["ct_sig"] = ca.Function("ct_sig", [t, x, p], list(signals))
     return funs
 
 
@@ -54,13 +56,14 @@ def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int) -> list[Path]:
     cg.generate(str(workdir) + os.sep)
     (workdir / "ct_config.h").write_text(
         f"#define PZ_NX {nx}\n#define PZ_NBOX2 {nbox2}\n#define PZ_NG {ng}\n"
+        f"#define PZ_NP {funs['ct_f0'].nnz_in(2)}\n"
         f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n")
     return [workdir / "ct_fields.c", workdir / "ct_config.h", workdir / "ct_fields.h"]
 
 
-def build(t, x, p, modes: dict, nbox2: int, signals: ca.Function) -> Path:
-    """Generate and compile the fields of *modes*, and *signals* ((t, x) -> (signals,
-    reference), evaluated over the outputs), with the driver; returns the cached .so."""
+def build(t, x, p, modes: dict, nbox2: int, signals) -> Path:
+    """Generate and compile the fields of *modes*, and *signals* ((signal, reference)
+    expressions, evaluated over the outputs), with the driver; returns the cached .so."""
     if not host.have(host.CC):
         raise NativeUnavailable(f"{host.CC} not found")
     inc = os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE")
@@ -96,16 +99,18 @@ def build(t, x, p, modes: dict, nbox2: int, signals: ca.Function) -> Path:
 class NativeCt:
     """One CVODE instance over the compiled fields (see ct_cvode_driver.c)."""
 
-    def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, maxord=5,
-                 dgmax=0.3, msbp=20, maxcor=3):
+    def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, par,
+                 maxord=5, dgmax=0.3, msbp=20, maxcor=3):
+        """par: the values of p after [sigma, rtol, atol] (the model's parameters)."""
         self.lib = ctypes.CDLL(str(so))
         self.nx, self.nbox2 = nx, nbox2
         L = self.lib
         L.pz_ct_new.restype = ctypes.c_void_p
-        L.pz_ct_new.argtypes = [ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_long,
-                                ctypes.c_double, ctypes.c_int, ctypes.c_double, ctypes.c_long, ctypes.c_int]
-        L.pz_ct_free.argtypes = [ctypes.c_void_p]
         dp, ip = np.ctypeslib.ndpointer(np.float64, flags="C"), np.ctypeslib.ndpointer(np.int32, flags="C")
+        L.pz_ct_new.argtypes = [ctypes.c_int, ctypes.c_double, ctypes.c_double, ctypes.c_long,
+                                ctypes.c_double, ctypes.c_int, ctypes.c_double, ctypes.c_long, ctypes.c_int,
+                                dp, ctypes.c_int]
+        L.pz_ct_free.argtypes = [ctypes.c_void_p]
         lp = np.ctypeslib.ndpointer(np.int64, flags="C")
         L.pz_ct_run.restype = ctypes.c_int
         L.pz_ct_run.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_int,
@@ -114,8 +119,9 @@ class NativeCt:
         L.pz_ct_signals.restype = ctypes.c_int
         L.pz_ct_signals.argtypes = [ctypes.c_void_p, ctypes.c_int, dp, dp, dp, dp]
         self.nsig, self.nref = (int(ctypes.c_int.in_dll(L, n).value) for n in ("pz_nsig", "pz_nref"))
+        par = np.ascontiguousarray(par, dtype=float)
         self.h = L.pz_ct_new(int(jump), rtol, atol, int(mxstep), nlscoef, int(maxord), dgmax, int(msbp),
-                             int(maxcor))
+                             int(maxcor), par, par.size)
         if not self.h:
             raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
         self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)

@@ -162,49 +162,88 @@ def _diverged_index(X, amplitude):
     return int(idx[0]) if idx.size else None
 
 
-def _ref_fun(M):
-    r = M.cfg["reference"]
+class _Params:
+    """The model's numbers as symbols: p_ctrl, p_plant and the reference's amplitude and
+    frequency. The continuous loop is built once in them; the CasADi engine substitutes the
+    values (numeric), the compiled core takes them at run time, so one build serves every
+    config of the same structure."""
+
+    def __init__(self, M):
+        r = M.cfg["reference"]
+        self.layout = M.layouts["p_ctrl"]
+        self.pc = ca.SX.sym("p_ctrl", np.size(M.p_ctrl))
+        self.pp = ca.SX.sym("p_plant", np.size(M.p_plant))
+        self.ref = ca.SX.sym("p_ref", 2)
+        self.sym = ca.vertcat(self.pc, self.pp, self.ref)
+        self.val = np.concatenate([np.ravel(M.p_ctrl), np.ravel(M.p_plant),
+                                   [float(r["amplitude"]), float(r["frequency_hz"])]])
+
+    def ctrl(self, name):
+        return self.pc[self.layout.index(name)]
+
+    def numeric(self, e):
+        """e (SX or list of SX) with the values in place of the symbols."""
+        return ca.substitute(e, self.sym, ca.DM(self.val)) if isinstance(e, ca.SX) else \
+            ca.substitute(list(e), [self.sym], [ca.DM(self.val)])
+
+
+def _ref_fun(M, P=None):
     t = ca.SX.sym("t")
-    return t, M.functions["reference"](t, r["amplitude"], r["frequency_hz"])
+    if P is None:
+        r = M.cfg["reference"]
+        return t, M.functions["reference"](t, r["amplitude"], r["frequency_hz"])
+    return t, M.functions["reference"](t, P.ref[0], P.ref[1])
+
+
+def _bounds(C, labels):
+    """{state: (lo, hi)} of each adaptive state present in *labels* (W_hat has no box),
+    from C[name] (numbers or symbols of p_ctrl)."""
+    lo, hi = C("theta_p_min"), C("theta_p_max")
+    out = {f"theta_p_hat[{i}]": (lo[i], hi[i]) for i in range(lo.shape[0])}
+    if "mu_hat" in labels:
+        out["mu_hat"] = (C("mu_min"), C("mu_max"))
+        out["K_a_hat"] = (C("K_a_hat_min"), C("K_a_hat_max"))
+    return out
 
 
 def _adaptive_bounds(M, labels):
     """Projection bounds of each adaptive state present in *labels*, read from the model's
-    p_ctrl (what the controller projects onto; W_hat has no box)."""
+    p_ctrl (what the controller projects onto)."""
     C = M.layouts["p_ctrl"].unpack(M.p_ctrl)
-    lo, hi = np.atleast_1d(C["theta_p_min"]), np.atleast_1d(C["theta_p_max"])
-    out = {f"theta_p_hat[{i}]": (float(lo[i]), float(hi[i])) for i in range(len(lo))}
-    if "mu_hat" in labels:
-        out["mu_hat"] = (float(C["mu_min"]), float(C["mu_max"]))
-        out["K_a_hat"] = (float(C["K_a_hat_min"]), float(C["K_a_hat_max"]))
-    return out
+    b = _bounds(lambda k: np.atleast_1d(C[k]), labels)
+    return {k: (float(np.ravel(lo)[0]), float(np.ravel(hi)[0])) for k, (lo, hi) in b.items()}
 
 
 # ----------------------------------------------------------------------------- continuous
-def _ct_setup(M, compensated):
-    """(x sym, t sym, ode expr, x0, labels, signal Function, signal names)."""
+def _ct_setup(M, compensated, P=None):
+    """(x sym, t sym, ode expr, x0, labels, signal expr, reference expr, signal names), the
+    expressions in x, t and the parameter symbols P (numeric when P is None)."""
+    if P is None:
+        P = _Params(M)
+        x, t, ode, x0, labels, sig, ref, names = _ct_setup(M, compensated, P)
+        ode, sig, ref = P.numeric([ode, sig, ref])
+        return x, t, ode, x0, labels, sig, ref, names
     F = M.functions
-    t, ref = _ref_fun(M)
+    t, ref = _ref_fun(M, P)
     if compensated:
         n = M.layouts["x_plant"].size + M.layouts["x_ctrl_ct"].size
         x = ca.SX.sym("x", n)
-        ode = F["closed_loop_ct"](x, ref, M.p_ctrl, M.p_plant)
-        sig = F["closed_loop_ct_signals"](x, ref, M.p_ctrl, M.p_plant)
+        ode = F["closed_loop_ct"](x, ref, P.pc, P.pp)
+        sig = F["closed_loop_ct_signals"](x, ref, P.pc, P.pp)
         names = CT_SIGNALS
         x0 = np.concatenate([M.x0("x_plant"), M.x0("x_ctrl_ct")])
         labels = M.layouts["x_plant"].labels() + M.layouts["x_ctrl_ct"].labels()
     else:
         x = ca.SX.sym("x", M.layouts["x_base"].size)
-        ode = F["baseline_ct"](x, ref, M.p_ctrl, M.p_plant)
-        sig = F["baseline_ct_signals"](x, ref, M.p_ctrl, M.p_plant)
+        ode = F["baseline_ct"](x, ref, P.pc, P.pp)
+        sig = F["baseline_ct_signals"](x, ref, P.pc, P.pp)
         names = BASE_SIGNALS
         x0 = M.x0("x_base")
         labels = M.layouts["x_base"].labels()
     if compensated:   # v'_nn, the jump unit's switching variable, is a signal too
-        sig = list(sig) + [_switching_function(M, x, t, labels)[0]]
+        sig = list(sig) + [_switching_function(M, x, t, labels, P)[0]]
         names = names + ("v_dot_nn",)
-    sigf = ca.Function("sig", [t, x], [ca.vertcat(*sig), ref])
-    return x, t, ode, x0, labels, sigf, names
+    return x, t, ode, x0, labels, ca.vertcat(*sig), ref, names
 
 
 def _eval_signals(sigf, names, t, X):
@@ -213,16 +252,16 @@ def _eval_signals(sigf, names, t, X):
     return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
-def _switching_function(M, x, t, labels):
+def _switching_function(M, x, t, labels, P):
     """s(x, t) = v'_nn, the k = 0 jump unit's switching variable, from the model's own
     blocks (closed_loop_ct_signals, then the compensator with F_2_hat = 0), and the state
     component it is affine in (tau_hat: ds/dtau_hat = -mu_hat*k_b, a function of mu_hat only)."""
     F = M.functions
-    t_, ref = _ref_fun(M)
+    t_, ref = _ref_fun(M, P)
     ref = ca.substitute(ref, t_, t)
-    sig = F["closed_loop_ct_signals"](x, ref, M.p_ctrl, M.p_plant)
+    sig = F["closed_loop_ct_signals"](x, ref, P.pc, P.pp)
     out = dict(zip(F["closed_loop_ct_signals"].name_out(), sig))
-    k_b = float(M.layouts["p_ctrl"].unpack(M.p_ctrl)["k_b"])
+    k_b = P.ctrl("k_b")
     i_mu, i_th = labels.index("mu_hat"), labels.index("tau_hat")
     s = F["compensator"](x[i_mu], k_b, out["tau_pd"], x[i_th], out["tau_pd_dot"], 0, out["r_p"])[0]
     ds = ca.jacobian(s, x[i_th])
@@ -293,8 +332,14 @@ class _CtSolver:
                           fallback_windows=[])
 
     def _build(self, M, compensated, rtol, atol, max_steps, slide_h, engine):
-        x, t, ode, x0, labels, sigf, names = _ct_setup(M, compensated)
-        self.x0, self.labels, self.sigf, self.names = x0, labels, sigf, names
+        """Every expression in the parameter symbols P; the Python-side Functions (and the
+        CasADi engine) take them numeric (P.numeric), the compiled core at run time."""
+        P = _Params(M)
+        x, t, ode_p, x0, labels, sig_p, ref_p, names = _ct_setup(M, compensated, P)
+        num = P.numeric
+        ode = num(ode_p)
+        self.sigf = ca.Function("sig", [t, x], num([sig_p, ref_p]))
+        self.x0, self.labels, self.names = x0, labels, names
         self.jump = compensated
         self.opts = dict(reltol=rtol, abstol=atol, disable_internal_warnings=True, nonlin_conv_coeff=NEWTON_COEFF)
         self.max_steps = max_steps
@@ -304,18 +349,18 @@ class _CtSolver:
         self.box_hi = np.array([bounds[k][1] for k in bounds])
         self.clip_fun = ca.Function("box_clip", [x], [_box_clip(x, self.box_idx, self.box_lo, self.box_hi)])
         tau, t_off, dt, sigma = (ca.SX.sym(n) for n in ("tau", "t_off", "dt", "sigma"))
-        fields = {"free": ode}
+        fields = {"free": ode_p}
         if compensated:
-            s, ds, i_th = _switching_function(M, x, t, labels)
+            s, ds, i_th = _switching_function(M, x, t, labels, P)
             e = ca.DM.zeros(x.numel())
             e[i_th] = 1.0
-            f_x = ca.Function("f", [x, t], [ode])
-            df_th = ca.Function("df_dtau_hat", [x, t], [ca.jtimes(ode, x, e)])
+            f_x = ca.Function("f", [x, t, P.sym], [ode_p])
+            df_th = ca.Function("df_dtau_hat", [x, t, P.sym], [ca.jtimes(ode_p, x, e)])
 
             def one_sided(sg):
                 d = sg * ca.fmax(0, JUMP_EPS - sg * s)   # s shift that puts the state on side sg
                 xs = x + e * (d / ds)
-                return f_x(xs, t) - df_th(xs, t) * (d / ds)
+                return f_x(xs, t, P.sym) - df_th(xs, t, P.sym) * (d / ds)
 
             f_p, f_m = one_sided(1), one_sided(-1)
             grad, s_t = ca.jacobian(s, x), ca.jacobian(s, t)
@@ -332,7 +377,7 @@ class _CtSolver:
             # (Cauchy-Schwarz); |s| below that is indistinguishable from 0 at these
             # tolerances (~1e-4 V/s at rtol 1e-10: s amplifies y by ~1e7 through y'')
             band = ca.sqrt(float(x.numel())) * ca.norm_2(grad.T * (rtol * ca.fabs(x) + atol))
-            self.s_fun = ca.Function("s", [x, t], [s, band])
+            self.s_fun = ca.Function("s", [x, t], num([s, band]))
             # projection onto s = target, smallest in the integrator's error norm: each
             # Newton step moves x by w*grad (target - s)/(grad.w.grad), w = (rtol|x| + atol)^2
             target, xn = ca.SX.sym("target"), x
@@ -340,14 +385,14 @@ class _CtSolver:
                 s_n, g_n = ca.substitute(s, x, xn), ca.substitute(grad, x, xn).T
                 w = (rtol * ca.fabs(xn) + atol) ** 2
                 xn = xn + w * g_n * ((target - s_n) / ca.dot(g_n, w * g_n))
-            self.onto_fun = ca.Function("onto", [x, t, target], [xn])
+            self.onto_fun = ca.Function("onto", [x, t, target], num([xn]))
             self.err_weight = lambda v: rtol * np.abs(v) + atol
-            self.a_fun = ca.Function("a_pm", [x, t], [a_p, a_m])
-        self.native = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("band"),
-                                        locals().get("a_p"), locals().get("a_m"), rtol, atol, engine)
+            self.a_fun = ca.Function("a_pm", [x, t], num([a_p, a_m]))
+        self.native = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("a_p"),
+                                        locals().get("a_m"), rtol, atol, engine, P, (sig_p, ref_p), labels)
         E = ca.SX(0, 1)
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
-                                   [dt * ca.substitute(rhs, t, t_off + tau * dt), E, E, E],
+                                   [dt * ca.substitute(num(rhs), t, t_off + tau * dt), E, E, E],
                                    ca.dyn_in(), ca.dyn_out()) for m, rhs in fields.items()}
         self._integrators = {}
         self._lie = _lie_block(x, t, ode, slide_h, int(round(OUTPUT_DT / slide_h)),
@@ -355,7 +400,7 @@ class _CtSolver:
         self.h_lie = slide_h
 
     # -- native core
-    def _native_core(self, x, t, sigma, fields, s, band, a_p, a_m, rtol, atol, engine):
+    def _native_core(self, x, t, sigma, fields, s, a_p, a_m, rtol, atol, engine, P, signals, labels):
         """The compiled CVODE core over the same fields (codegen.native_ct), or None.
 
         engine "auto": native when SUNDIALS and gcc are there, else CasADi's CVODES
@@ -366,19 +411,20 @@ class _CtSolver:
         # the tolerances enter only the band of the crossing test; as parameters, one
         # compiled core serves every tolerance
         rt, at = ca.SX.sym("rtol"), ca.SX.sym("atol")
-        p = ca.vertcat(sigma, rt, at)
+        p = ca.vertcat(sigma, rt, at, P.sym)
         if self.jump:
             band = ca.sqrt(float(x.numel())) * ca.norm_2(ca.jacobian(s, x).T * (rt * ca.fabs(x) + at))
-        box = ca.vertcat(*[c for i, k in enumerate(self.box_idx)
-                           for c in (x[int(k)] - self.box_lo[i], self.box_hi[i] - x[int(k)])])
+        bounds = _bounds(P.ctrl, labels)     # the box in the parameter symbols, as _adaptive_bounds
+        box = ca.vertcat(*[c for k, (lo, hi) in bounds.items()
+                           for c in (x[labels.index(k)] - lo, hi - x[labels.index(k)])])
         modes = {0: (fields["free"], ca.vertcat(box, sigma * s, sigma * s + band, sigma * s - band)
                      if self.jump else box)}
         modes[1] = (fields["slide"], ca.vertcat(box, a_m, -a_p)) if self.jump else modes[0]
         nbox2 = 2 * len(self.box_idx)
         try:
-            so = native_ct.build(t, x, p, modes, nbox2, self.sigf)
+            so = native_ct.build(t, x, p, modes, nbox2, signals)
             return native_ct.NativeCt(so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF,
-                                      **NATIVE_OPTS)
+                                      P.val, **NATIVE_OPTS)
         except native_ct.NativeUnavailable as e:
             if engine == "native":
                 raise

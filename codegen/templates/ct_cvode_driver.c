@@ -5,7 +5,8 @@
  *
  * Two modes (0 = free, 1 = sliding), each with ct_f<m>(t, x, p) -> f,
  * ct_J<m>(t, x, p) -> dense df/dx (column-major, as SUNDIALS' dense matrix) and
- * ct_g<m>(t, x, p) -> event indicators; p = [sigma, rtol, atol]. The root vector CVODE sees
+ * ct_g<m>(t, x, p) -> event indicators; p = [sigma, rtol, atol, model parameters]
+ * (PZ_NP values: everything that may change between runs). The root vector CVODE sees
  * has PZ_NBOX2 box indicators (x - lo, hi - x; an event when one turns negative),
  * then two mode indicators: free, armed: [sigma*s, 1]; free, disarmed:
  * [sigma*s + band, sigma*s - band] (the second an "arm" event when it turns
@@ -39,7 +40,7 @@ typedef struct {
     SUNMatrix A;
     SUNLinearSolver LS;
     int mode, armed, jump;
-    double p[3]; /* sigma, rtol, atol */
+    double p[PZ_NP]; /* sigma, rtol, atol, the model's parameters */
     double *gbuf;
     const casadi_real **arg;
     casadi_real **res;
@@ -238,6 +239,7 @@ int pz_ct_signals(void *vh, int n, const double *T, const double *X, double *S, 
     for (i = 0; i < n; i++) {
         h->arg[0] = T + i;
         h->arg[1] = X + (size_t)i * PZ_NX;
+        h->arg[2] = h->p;
         h->res[0] = S + (size_t)i * PZ_NSIG;
         h->res[1] = R + (size_t)i * PZ_NREF;
         if (ct_sig(h->arg, h->res, h->iw, h->w, 0))
@@ -247,14 +249,18 @@ int pz_ct_signals(void *vh, int n, const double *T, const double *X, double *S, 
 }
 
 void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef, int maxord, double dgmax,
-                long msbp, int maxcor)
+                long msbp, int maxcor, const double *par, int npar)
 {
     int dir[PZ_NBOX2 + 2];
     casadi_int sz[4];
     int i;
-    pz_ct *h = (pz_ct *)calloc(1, sizeof(pz_ct));
+    pz_ct *h;
+    if (npar != PZ_NP - 3)
+        return NULL;
+    h = (pz_ct *)calloc(1, sizeof(pz_ct));
     if (!h)
         return NULL;
+    memcpy(h->p + 3, par, sizeof(double) * (size_t)npar);
     work_max(sz);
     h->arg = (const casadi_real **)calloc((size_t)(sz[0] > 3 ? sz[0] : 3), sizeof(casadi_real *));
     h->res = (casadi_real **)calloc((size_t)(sz[1] > 1 ? sz[1] : 1), sizeof(casadi_real *));
