@@ -49,19 +49,19 @@ def functions(t, x, p, modes: dict, signals) -> dict:
     return funs
 
 
-def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int) -> list[Path]:
+def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int, nrs: int) -> list[Path]:
     cg = ca.CodeGenerator("ct_fields.c", dict(with_header=True))
     for name in NAMES:
         cg.add(funs[name])
     cg.generate(str(workdir) + os.sep)
     (workdir / "ct_config.h").write_text(
         f"#define PZ_NX {nx}\n#define PZ_NBOX2 {nbox2}\n#define PZ_NG {ng}\n"
-        f"#define PZ_NP {funs['ct_f0'].nnz_in(2)}\n"
+        f"#define PZ_NP {funs['ct_f0'].nnz_in(2)}\n#define PZ_NRS {nrs}\n"
         f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n")
     return [workdir / "ct_fields.c", workdir / "ct_config.h", workdir / "ct_fields.h"]
 
 
-def build(t, x, p, modes: dict, nbox2: int, signals) -> Path:
+def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int) -> Path:
     """Generate and compile the fields of *modes*, and *signals* ((signal, reference)
     expressions, evaluated over the outputs), with the driver; returns the cached .so."""
     if not host.have(host.CC):
@@ -72,7 +72,7 @@ def build(t, x, p, modes: dict, nbox2: int, signals) -> Path:
     with tempfile.TemporaryDirectory(prefix="piezoctl-ct-") as d:
         work = Path(d)
         funs = functions(t, x, p, modes, signals)
-        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel())) + [DRIVER]
+        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel()), nrs) + [DRIVER]
         base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", *([f"-I{inc}"] if inc else [])]
         key = [c for c in base if c != f"-I{work}"] + [OPT, DRIVER_OPT, *LIBS]   # not the temp dir
         h = hashlib.sha256(" ".join(key).encode())
@@ -99,7 +99,7 @@ def build(t, x, p, modes: dict, nbox2: int, signals) -> Path:
 class NativeCt:
     """One CVODE instance over the compiled fields (see ct_cvode_driver.c)."""
 
-    def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, par,
+    def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, par, nrs,
                  maxord=5, dgmax=0.3, msbp=20, maxcor=3):
         """par: the values of p after [sigma, rtol, atol] (the model's parameters)."""
         self.lib = ctypes.CDLL(str(so))
@@ -125,7 +125,7 @@ class NativeCt:
         if not self.h:
             raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
         self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)
-        self._which, self._status = np.zeros(nbox2 + 2, np.int32), np.zeros(2, np.int32)
+        self._which, self._status = np.zeros(nbox2 + 2 + nrs, np.int32), np.zeros(2, np.int32)
         self.stats = np.zeros(8, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its
 
     def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim):

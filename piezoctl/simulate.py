@@ -252,6 +252,21 @@ def _eval_signals(sigf, names, t, X):
     return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
+def _restart_indicators(M, x, t, labels, P):
+    """v -+ v_s: where the field jumps with no mode change: the plant's Duhem g(v) (and the
+    kink of f(v)) at |v| = v_s of p_plant, and, in the compensated loop, the k = 0 jump
+    units of the network at v = +-v_s of p_ctrl. v is a state of the compensated loop and
+    tau_pd (a signal) in the baseline."""
+    v_s_plant = P.pp[M.layouts["p_plant"].index("v_s")]
+    if "v" in labels:
+        v, levels = x[labels.index("v")], [v_s_plant, P.ctrl("v_s")]
+    else:
+        t_, ref = _ref_fun(M, P)
+        sig = M.functions["baseline_ct_signals"](x, ca.substitute(ref, t_, t), P.pc, P.pp)
+        v, levels = sig[0], [v_s_plant]
+    return ca.vertcat(*[v - sg * lv for lv in levels for sg in (1, -1)])
+
+
 def _switching_function(M, x, t, labels, P):
     """s(x, t) = v'_nn, the k = 0 jump unit's switching variable, from the model's own
     blocks (closed_loop_ct_signals, then the compensator with F_2_hat = 0), and the state
@@ -389,7 +404,7 @@ class _CtSolver:
             self.err_weight = lambda v: rtol * np.abs(v) + atol
             self.a_fun = ca.Function("a_pm", [x, t], num([a_p, a_m]))
         self.native = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("a_p"),
-                                        locals().get("a_m"), rtol, atol, engine, P, (sig_p, ref_p), labels)
+                                        locals().get("a_m"), rtol, atol, engine, P, (sig_p, ref_p), labels, M)
         E = ca.SX(0, 1)
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
                                    [dt * ca.substitute(num(rhs), t, t_off + tau * dt), E, E, E],
@@ -400,7 +415,7 @@ class _CtSolver:
         self.h_lie = slide_h
 
     # -- native core
-    def _native_core(self, x, t, sigma, fields, s, a_p, a_m, rtol, atol, engine, P, signals, labels):
+    def _native_core(self, x, t, sigma, fields, s, a_p, a_m, rtol, atol, engine, P, signals, labels, M):
         """The compiled CVODE core over the same fields (codegen.native_ct), or None.
 
         engine "auto": native when SUNDIALS and gcc are there, else CasADi's CVODES
@@ -417,14 +432,17 @@ class _CtSolver:
         bounds = _bounds(P.ctrl, labels)     # the box in the parameter symbols, as _adaptive_bounds
         box = ca.vertcat(*[c for k, (lo, hi) in bounds.items()
                            for c in (x[labels.index(k)] - lo, hi - x[labels.index(k)])])
-        modes = {0: (fields["free"], ca.vertcat(box, sigma * s, sigma * s + band, sigma * s - band)
-                     if self.jump else box)}
-        modes[1] = (fields["slide"], ca.vertcat(box, a_m, -a_p)) if self.jump else modes[0]
+        rs = _restart_indicators(M, x, t, labels, P)
+        one = ca.SX.ones(3)
+        modes = {0: (fields["free"], ca.vertcat(box, ca.vertcat(sigma * s, sigma * s + band, sigma * s - band)
+                                                if self.jump else one, rs))}
+        modes[1] = (fields["slide"] if self.jump else fields["free"],
+                    ca.vertcat(box, ca.vertcat(a_m, -a_p) if self.jump else one[:2], rs))
         nbox2 = 2 * len(self.box_idx)
         try:
-            so = native_ct.build(t, x, p, modes, nbox2, signals)
+            so = native_ct.build(t, x, p, modes, nbox2, signals, rs.numel())
             return native_ct.NativeCt(so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF,
-                                      P.val, **NATIVE_OPTS)
+                                      P.val, rs.numel(), **NATIVE_OPTS)
         except native_ct.NativeUnavailable as e:
             if engine == "native":
                 raise
@@ -492,6 +510,8 @@ class _CtSolver:
             self.stats["failed_cvodes_calls"] += 1
             self.sigma, self.sliding, self.armed = snap
             x0, t0 = (rows[-1][-1], tk + (j - 1) * OUTPUT_DT) if rows else (xk, tk)
+            self.stats.setdefault("native_failures", []).append(
+                [round(t0, 9), status if status != native_event else "event storm"])
             r1, f1 = self._one(x0, t0)
             rows.append(r1)
             flags.append(f1)
@@ -532,6 +552,9 @@ class _CtSolver:
         nb = 2 * len(self.box_idx)
         if np.any(which[:nb]):
             return self._box_event(x), t
+        if not np.any(which[nb:nb + 2]):    # only a restart surface (|v| = v_s): same state, new start
+            self.stats["discontinuity_restarts"] = self.stats.get("discontinuity_restarts", 0) + 1
+            return x, t
         return self._transition(x, t), t
 
     # -- integration primitives

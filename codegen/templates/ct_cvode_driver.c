@@ -10,8 +10,11 @@
  * has PZ_NBOX2 box indicators (x - lo, hi - x; an event when one turns negative),
  * then two mode indicators: free, armed: [sigma*s, 1]; free, disarmed:
  * [sigma*s + band, sigma*s - band] (the second an "arm" event when it turns
- * positive); sliding: [a_-, -a_+]. A run stops at the first event, returning the
- * state there (CVODE's located root), and the caller handles the transition.
+ * positive); sliding: [a_-, -a_+]; then PZ_NRS restart indicators (surfaces where
+ * the field jumps without a mode change, e.g. |v| = v_s: a crossing either way
+ * restarts the method). ct_g0 is [box, 3 mode, restart], ct_g1 [box, 2 mode,
+ * restart]. A run stops at the first event, returning the state there (CVODE's
+ * located root), and the caller handles the transition.
  */
 #include <math.h>
 #include <stdlib.h>
@@ -25,6 +28,7 @@
 #include "ct_config.h"
 
 #define NMODE 2
+#define NROOT (PZ_NBOX2 + 2 + PZ_NRS)
 
 typedef int (*gen_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
 typedef int (*gen_fn_work)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
@@ -80,6 +84,7 @@ static int roots(double t, N_Vector y, double *gout, void *ud)
     if (eval(G[h->mode], h, t, N_VGetArrayPointer(y), g))
         return -1;
     memcpy(gout, g, sizeof(double) * PZ_NBOX2);
+    memcpy(gout + PZ_NBOX2 + 2, g + PZ_NBOX2 + (h->mode == 1 ? 2 : 3), sizeof(double) * PZ_NRS);
     if (!h->jump) {
         gout[PZ_NBOX2] = gout[PZ_NBOX2 + 1] = 1.0;
     } else if (h->mode == 1 || !h->armed) {
@@ -251,7 +256,7 @@ int pz_ct_signals(void *vh, int n, const double *T, const double *X, double *S, 
 void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef, int maxord, double dgmax,
                 long msbp, int maxcor, const double *par, int npar)
 {
-    int dir[PZ_NBOX2 + 2];
+    int dir[NROOT];
     casadi_int sz[4];
     int i;
     pz_ct *h;
@@ -283,14 +288,14 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
         return NULL;
     }
     memset(N_VGetArrayPointer(h->y), 0, sizeof(double) * PZ_NX);
-    for (i = 0; i < PZ_NBOX2 + 2; i++)
-        dir[i] = -1;
+    for (i = 0; i < NROOT; i++)
+        dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0;
     dir[PZ_NBOX2 + 1] = jump ? -1 : 0;
     if (CVodeInit(h->cv, rhs, 0.0, h->y) || CVodeSStolerances(h->cv, rtol, atol) || CVodeSetUserData(h->cv, h)
         || CVodeSetLinearSolver(h->cv, h->LS, h->A) || CVodeSetJacFn(h->cv, jac)
         || CVodeSetMaxNumSteps(h->cv, mxstep) || CVodeSetNonlinConvCoef(h->cv, nlscoef)
         || CVodeSetMaxOrd(h->cv, maxord) || CVodeSetDeltaGammaMaxLSetup(h->cv, dgmax)
-        || CVodeSetLSetupFrequency(h->cv, msbp) || CVodeSetMaxNonlinIters(h->cv, maxcor) || CVodeRootInit(h->cv, PZ_NBOX2 + 2, roots)
+        || CVodeSetLSetupFrequency(h->cv, msbp) || CVodeSetMaxNonlinIters(h->cv, maxcor) || CVodeRootInit(h->cv, NROOT, roots)
         || CVodeSetRootDirection(h->cv, dir) || CVodeSetNoInactiveRootWarn(h->cv)
         || CVodeSetErrFile(h->cv, NULL)) { /* failures are returned (status), not printed */
         pz_ct_free(h);
@@ -351,8 +356,8 @@ static int arm_only(const pz_ct *h, const int *which)
     int i;
     if (!h->jump || h->mode != 0 || h->armed || !which[PZ_NBOX2 + 1])
         return 0;
-    for (i = 0; i < PZ_NBOX2 + 1; i++)
-        if (which[i])
+    for (i = 0; i < NROOT; i++)
+        if (which[i] && i != PZ_NBOX2 + 1)
             return 0;
     return 1;
 }
