@@ -138,6 +138,19 @@ class NativeCt:
         return (X[:k], int(self._status[0]), float(self._t_ev[0]), self._x_ev.copy(), self._which.copy(),
                 bool(self._status[1]))
 
+    def lu_solve(self, A, b):
+        """(x, L\\U factors, row swaps) of the core's own LU on A x = b (for tests)."""
+        a = np.asfortranarray(A, dtype=float).ravel(order="F").copy()
+        x = np.array(b, dtype=float)
+        piv = np.zeros(self.nx, np.int64)
+        L = self.lib
+        L.pz_ct_lu_solve.restype = ctypes.c_int
+        L.pz_ct_lu_solve.argtypes = [np.ctypeslib.ndpointer(np.float64, flags="C")] * 2 + \
+            [np.ctypeslib.ndpointer(np.int64, flags="C")]
+        if L.pz_ct_lu_solve(a, x, piv):
+            raise ZeroDivisionError("pz_ct_lu_solve: zero pivot")
+        return x, a.reshape((self.nx, self.nx), order="F"), piv
+
     def signals(self, T, X, names):
         """({name: column}, reference rows) of the signal function at every output."""
         n = len(T)

@@ -284,3 +284,39 @@ def test_native_failure_is_redone_by_the_casadi_path(cfg, model):
     Z = X[:, S.box_idx]
     assert np.all((Z >= S.box_lo) & (Z <= S.box_hi))
     assert S.stats["failed_cvodes_calls"] >= 1 and S.stats["fallback_intervals"] >= 1
+
+
+def test_core_lu_is_backward_stable(cfg, model):
+    """The compiled core's own LU (partial pivoting, zero skipping) on matrices like the ones
+    CVODE hands it, I - gamma*J at states of the run (gamma from 1e-9 to 1e-3, so the pivots
+    change), and on random ones: Wilkinson's bound |Pb - PA x| <= gamma_3n |L||U| |x| (gamma_k =
+    k u / (1 - k u), computed factors) holds row by row, plus gamma_(n+1) (|PA||x| + |Pb|) for
+    evaluating the residual itself in floating point; and |l_ij| <= 1 (partial pivoting)."""
+    _require_sundials()
+    r, a = sim.ct_tolerances(cfg, True)
+    S = sim._CtSolver(model, True, r, a, 5)
+    n = S.x0.size
+    u = np.finfo(float).eps / 2
+    gam = 3 * n * u / (1 - 3 * n * u)
+    x_sym, t_sym, ode, *_ = sim._ct_setup(model, True)
+    Jf = sim.ca.Function("J", [x_sym, t_sym], [sim.ca.jacobian(ode, x_sym)])
+    res = sim.simulate(cfg, model=model, progress=None, duration=0.5)
+    rng = np.random.default_rng(1)
+    mats = [np.eye(n) - g * np.array(Jf(res.x[k], res.t[k])) for k in (0, 3, 250, 500) for g in (1e-9, 1e-6, 1e-3)]
+    mats += [rng.standard_normal((n, n)) for _ in range(3)]
+    Z = rng.standard_normal((n, n)); Z[:, 5] = 0.0; Z[5, 5] = 1.0   # a zero row/column pattern
+    mats.append(Z)
+    g_res = (n + 1) * u / (1 - (n + 1) * u)
+    for A in mats:
+        b = rng.standard_normal(n)
+        x, LU, piv = S.native.lu_solve(A, b)
+        L, U = np.tril(LU, -1) + np.eye(n), np.triu(LU)
+        bound = gam * (np.abs(L) @ np.abs(U) @ np.abs(x))
+        # the residual against A with its rows swapped as the factorization did (P A = L U)
+        PA, Pb = A.copy(), b.copy()
+        for k, p in enumerate(piv):
+            PA[[k, p]] = PA[[p, k]]
+            Pb[[k, p]] = Pb[[p, k]]
+        bound += g_res * (np.abs(PA) @ np.abs(x) + np.abs(Pb))
+        assert np.all(np.abs(Pb - PA @ x) <= bound), np.max(np.abs(Pb - PA @ x) / bound)
+        assert np.all(np.abs(np.tril(LU, -1)) <= 1.0)          # partial pivoting: |l_ij| <= 1

@@ -119,10 +119,9 @@ static SUNLinearSolver_ID lu_id(SUNLinearSolver S)
     return SUNLINEARSOLVER_CUSTOM;
 }
 
-static int lu_setup(SUNLinearSolver S, SUNMatrix M)
+/* In place: a (column-major) = P^T L U, piv the row swaps; SUNLS_LUFACT_FAIL on a zero pivot. */
+static int lu_factor(double *a, sunindextype *piv)
 {
-    sunindextype *piv = ((lu_content *)S->content)->piv;
-    double *a = SM_DATA_D(M);
     int i, j, k, p;
     for (k = 0; k < PZ_NX; k++) {
         double *ak = a + (size_t)k * PZ_NX, amax = 0.0;
@@ -157,15 +156,10 @@ static int lu_setup(SUNLinearSolver S, SUNMatrix M)
     return SUNLS_SUCCESS;
 }
 
-static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, double tol)
+/* x <- (P^T L U)^-1 x with the factors of lu_factor. */
+static void lu_subst(const double *a, const sunindextype *piv, double *x)
 {
-    const sunindextype *piv = ((lu_content *)S->content)->piv;
-    const double *a = SM_DATA_D(M);
-    double *x = N_VGetArrayPointer(xv);
     int i, k;
-    (void)tol;
-    if (xv != bv)
-        memcpy(x, N_VGetArrayPointer(bv), sizeof(double) * PZ_NX);
     for (k = 0; k < PZ_NX; k++) /* P b: the rows were swapped whole, L's part included */
         if (piv[k] != k) {
             double tmp = x[k];
@@ -184,7 +178,33 @@ static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, do
             for (i = 0; i < k; i++)
                 x[i] -= a[(size_t)k * PZ_NX + i] * xk;
     }
+}
+
+static int lu_setup(SUNLinearSolver S, SUNMatrix M)
+{
+    return lu_factor(SM_DATA_D(M), ((lu_content *)S->content)->piv);
+}
+
+static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, double tol)
+{
+    double *x = N_VGetArrayPointer(xv);
+    (void)tol;
+    if (xv != bv)
+        memcpy(x, N_VGetArrayPointer(bv), sizeof(double) * PZ_NX);
+    lu_subst(SM_DATA_D(M), ((lu_content *)S->content)->piv, x);
     return SUNLS_SUCCESS;
+}
+
+/* For tests: the factors (a, in place) and x = A^-1 b of the solver above; 0 on success. */
+int pz_ct_lu_solve(double *a, double *x, long *piv)
+{
+    sunindextype p[PZ_NX];
+    int k, r = lu_factor(a, p);
+    for (k = 0; k < PZ_NX; k++)
+        piv[k] = (long)p[k];
+    if (r == SUNLS_SUCCESS)
+        lu_subst(a, p, x);
+    return r;
 }
 
 static int lu_free(SUNLinearSolver S)
