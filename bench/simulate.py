@@ -46,6 +46,8 @@ REF_MARGIN = 10.0
 SLACK = 1.25
 #: timings of the matched pair: best of this many (other jobs share the 2 cores)
 REPEAT = 3
+#: timings of every ladder entry, both solvers: best of this many
+LADDER_REPEAT = 2
 #: output grid of piezoctl's continuous loop (simulate.OUTPUT_DT)
 OUTPUT_DT = 1e-3
 #: tolerance ladders (rtol; atol = rtol/100, as piezoctl's per-loop defaults), in half
@@ -366,15 +368,19 @@ def _pick(rows, target):
 
 
 def _ladder(name, rtols, run, t_ref, y_ref):
+    """Each tolerance run LADDER_REPEAT times, its wall the best of them: the pick below is the
+    fastest run within the target, so a first call's set-up (piezoctl builds its solver for a
+    new tolerance from the cached core, ~0.15 s) or a load spike must not decide it."""
     rows = []
     for rtol in rtols:
         try:
             t, y, w, n = run(rtol)
+            w = min([w] + [run(rtol)[2] for _ in range(LADDER_REPEAT - 1)])
         except RuntimeError as e:  # e.g. BDF "step size less than spacing": recorded, not fatal
             print(f"{name:9s} rtol {rtol:.3g}: failed ({e})", flush=True)
             continue
         rows.append(dict(rtol=rtol, wall=w, err=_err(t, y, t_ref, y_ref), y=y))
-        print(f"{name:9s} rtol {rtol:.3g}: wall {w:7.2f} s  max|y-y_ref| {rows[-1]['err']:.2e}  {n}", flush=True)
+        print(f"{name:9s} rtol {rtol:.3g}: wall {w:7.3f} s  max|y-y_ref| {rows[-1]['err']:.2e}  {n}", flush=True)
     return rows
 
 
