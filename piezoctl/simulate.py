@@ -337,6 +337,9 @@ class _CtSolver:
             self.sigma = 1.0 if float(self.s_fun(self.x0, 0.0)[0]) >= 0 else -1.0
         self.t_end, self.ylim = math.inf, math.inf
         self._cont = False
+        # each solver its own CVODE instance on the shared, cached library: runs may interleave
+        from piezoctl.codegen import native_ct
+        self.native = native_ct.NativeCt(*self._native_args, **NATIVE_OPTS) if self._native_args else None
         self._native_seen = self.native.stats.copy() if self.native else None
         self.stats = dict(engine="sundials-cvode" if self.native else "casadi-cvodes", nsteps=0, nfevals=0,
                           njacevals=0, netfails=0, nncfails=0, cvodes_calls=0,
@@ -403,7 +406,7 @@ class _CtSolver:
             self.onto_fun = ca.Function("onto", [x, t, target], num([xn]))
             self.err_weight = lambda v: rtol * np.abs(v) + atol
             self.a_fun = ca.Function("a_pm", [x, t], num([a_p, a_m]))
-        self.native = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("a_p"),
+        self._native_args = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("a_p"),
                                         locals().get("a_m"), rtol, atol, engine, P, (sig_p, ref_p), labels, M)
         E = ca.SX(0, 1)
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
@@ -416,7 +419,8 @@ class _CtSolver:
 
     # -- native core
     def _native_core(self, x, t, sigma, fields, s, a_p, a_m, rtol, atol, engine, P, signals, labels, M):
-        """The compiled CVODE core over the same fields (codegen.native_ct), or None.
+        """The compiled CVODE core over the same fields (codegen.native_ct): the arguments of
+        its NativeCt, or None.
 
         engine "auto": native when SUNDIALS and gcc are there, else CasADi's CVODES
         (a one-line note on stderr); "native": required; "casadi": never."""
@@ -441,8 +445,9 @@ class _CtSolver:
         nbox2 = 2 * len(self.box_idx)
         try:
             so = native_ct.build(t, x, p, modes, nbox2, signals, rs.numel())
-            return native_ct.NativeCt(so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF,
-                                      P.val, rs.numel(), **NATIVE_OPTS)
+            args = (so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF, P.val, rs.numel())
+            native_ct.NativeCt(*args, **NATIVE_OPTS)      # fails here, not later, if the core cannot start
+            return args
         except native_ct.NativeUnavailable as e:
             if engine == "native":
                 raise

@@ -320,3 +320,31 @@ def test_core_lu_is_backward_stable(cfg, model):
         bound += g_res * (np.abs(PA) @ np.abs(x) + np.abs(Pb))
         assert np.all(np.abs(Pb - PA @ x) <= bound), np.max(np.abs(Pb - PA @ x) / bound)
         assert np.all(np.abs(np.tril(LU, -1)) <= 1.0)          # partial pivoting: |l_ij| <= 1
+
+
+def test_solvers_of_one_model_run_interleaved(cfg, model):
+    """Two solvers built from the same cached core each own a CVODE instance: advancing them
+    alternately, from different initial states, gives exactly what each gives alone (a shared
+    integrator would continue one run from the other's state)."""
+    _require_sundials()
+    r, a = sim.ct_tolerances(cfg, True)
+    x0 = sim._CtSolver(model, True, r, a, 25).x0
+    starts = [x0, x0 + np.r_[1e-3, np.zeros(x0.size - 1)]]
+
+    def run(solvers, x_starts, chunks=4, m=25):
+        out = {id(S): [] for S in solvers}
+        state = {id(S): (xs, 0.0) for S, xs in zip(solvers, x_starts)}
+        for _ in range(chunks):
+            for S in solvers:
+                x, t = state[id(S)]
+                X, _ = S.advance(x, t, m)
+                out[id(S)].append(X)
+                state[id(S)] = (X[-1], t + X.shape[0] * sim.OUTPUT_DT)
+        return [np.vstack(out[id(S)]) for S in solvers]
+
+    S1, S2 = sim._CtSolver(model, True, r, a, 25), sim._CtSolver(model, True, r, a, 25)
+    assert S1.native.h != S2.native.h
+    a1, a2 = run([S1, S2], starts)
+    (b1,) = run([sim._CtSolver(model, True, r, a, 25)], starts[:1])
+    (b2,) = run([sim._CtSolver(model, True, r, a, 25)], starts[1:])
+    assert np.array_equal(a1, b1) and np.array_equal(a2, b2) and not np.array_equal(b1, b2)
