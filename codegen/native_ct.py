@@ -126,7 +126,7 @@ class NativeCt:
             raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
         self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)
         self._which, self._status = np.zeros(nbox2 + 2 + nrs, np.int32), np.zeros(2, np.int32)
-        self.stats = np.zeros(8, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its
+        self.stats = np.zeros(9, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its, arms
 
     def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim):
         """(X[k x nx], status, t_ev, x_ev, which, armed) of one pz_ct_run call."""

@@ -438,7 +438,9 @@ class _CtSolver:
                            for c in (x[labels.index(k)] - lo, hi - x[labels.index(k)])])
         rs = _restart_indicators(M, x, t, labels, P)
         one = ca.SX.ones(3)
-        modes = {0: (fields["free"], ca.vertcat(box, ca.vertcat(sigma * s, sigma * s + band, sigma * s - band)
+        # every indicator signals its event by turning negative (one root direction for all):
+        # the arm indicator is band - sigma*s (armed once sigma*s rises above the band)
+        modes = {0: (fields["free"], ca.vertcat(box, ca.vertcat(sigma * s, sigma * s + band, band - sigma * s)
                                                 if self.jump else one, rs))}
         modes[1] = (fields["slide"] if self.jump else fields["free"],
                     ca.vertcat(box, ca.vertcat(a_m, -a_p) if self.jump else one[:2], rs))
@@ -460,7 +462,7 @@ class _CtSolver:
         d = st - self._native_seen
         self._native_seen = st.copy()
         for k, v in zip(("nsteps", "nfevals", "njacevals", "netfails", "nncfails", "cvodes_calls",
-                         "nlinsetups", "nniters"), d):
+                         "nlinsetups", "nniters", "arm_events"), d):
             self.stats[k] = self.stats.get(k, 0) + int(v)
 
     def _events_at(self, x, t):

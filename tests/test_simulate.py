@@ -237,9 +237,15 @@ def _require_sundials():
 
 
 def test_native_engine_is_used_where_sundials_is_installed(paper_20s):
-    """CI installs libsundials-dev: the compiled core must be what ran, not the fallback."""
+    """CI installs libsundials-dev: the compiled core must be what ran, not the fallback.
+    And its in-core arming works: every crossing and every exit disarms the crossing test,
+    and in the paper scenario each is re-armed (sigma*s rises above the band) before the next
+    event (19 = 12 + 7; an arm indicator with the wrong root direction re-arms too rarely)."""
     _require_sundials()
     assert all(r.stats["engine"] == "sundials-cvode" for r in paper_20s)
+    st = paper_20s[0].stats
+    assert st["jump_crossings"] > 0 and st["sliding_exits"] > 0
+    assert st["arm_events"] == st["jump_crossings"] + st["sliding_exits"]
 
 
 def test_engines_agree(cfg, model):

@@ -8,9 +8,10 @@
  * ct_g<m>(t, x, p) -> event indicators; p = [sigma, rtol, atol, model parameters]
  * (PZ_NP values: everything that may change between runs). The root vector CVODE sees
  * has PZ_NBOX2 box indicators (x - lo, hi - x; an event when one turns negative),
- * then two mode indicators: free, armed: [sigma*s, 1]; free, disarmed:
- * [sigma*s + band, sigma*s - band] (the second an "arm" event when it turns
- * positive); sliding: [a_-, -a_+]; then PZ_NRS restart indicators (surfaces where
+ * then two mode indicators, an event when one turns negative: free, armed:
+ * [sigma*s, 1]; free, disarmed: [sigma*s + band, band - sigma*s] (the second the
+ * "arm" event: sigma*s rose above the band); sliding: [a_-, -a_+]; then PZ_NRS
+ * restart indicators (surfaces where
  * the field jumps without a mode change, e.g. |v| = v_s: a crossing either way
  * restarts the method). ct_g0 is [box, 3 mode, restart], ct_g1 [box, 2 mode,
  * restart]. A run stops at the first event, returning the state there (CVODE's
@@ -51,8 +52,8 @@ typedef struct {
     casadi_int *iw;
     casadi_real *w;
     double t_last;
-    long stats[8]; /* steps, rhs evals, jac evals, error-test fails, nonlinear conv fails, restarts,
-                      linear solver setups, Newton iterations */
+    long stats[9]; /* steps, rhs evals, jac evals, error-test fails, nonlinear conv fails, restarts,
+                      linear solver setups, Newton iterations, arm events (no restart) */
 } pz_ct;
 
 static int eval(gen_fn fn, pz_ct *h, double t, const double *x, double *out)
@@ -309,8 +310,7 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
     }
     memset(N_VGetArrayPointer(h->y), 0, sizeof(double) * PZ_NX);
     for (i = 0; i < NROOT; i++)
-        dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0;
-    dir[PZ_NBOX2 + 1] = jump ? -1 : 0;
+        dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0; /* box and mode: turning negative; restart: either way */
     if (CVodeInit(h->cv, rhs, 0.0, h->y) || CVodeSStolerances(h->cv, rtol, atol) || CVodeSetUserData(h->cv, h)
         || CVodeSetLinearSolver(h->cv, h->LS, h->A) || CVodeSetJacFn(h->cv, jac)
         || CVodeSetMaxNumSteps(h->cv, mxstep) || CVodeSetNonlinConvCoef(h->cv, nlscoef)
@@ -370,7 +370,8 @@ static void add_stats(pz_ct *h, const long base[7])
     h->stats[7] += v[6] - base[6];
 }
 
-/* The only root is the arm indicator (free mode, disarmed: sigma*s rose above its band). */
+/* The only root is the arm indicator (free mode, disarmed: sigma*s rose above its band,
+ * band - sigma*s turned negative). */
 static int arm_only(const pz_ct *h, const int *which)
 {
     int i;
@@ -423,6 +424,7 @@ int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, 
                 /* off the surface: the field is unchanged, so CVODE goes on (no restart);
                  * its next call re-evaluates the indicators at the root, now armed */
                 h->armed = 1;
+                h->stats[8] += 1;
                 continue;
             }
             *t_ev = t;
@@ -448,7 +450,7 @@ int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, 
     }
     add_stats(h, base);
     *armed_out = h->armed;
-    for (i = 0; i < 8; i++)
+    for (i = 0; i < 9; i++)
         stats[i] = h->stats[i];
     return k;
 }
