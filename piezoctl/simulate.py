@@ -412,7 +412,7 @@ class _CtSolver:
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
                                    [dt * ca.substitute(num(rhs), t, t_off + tau * dt), E, E, E],
                                    ca.dyn_in(), ca.dyn_out()) for m, rhs in fields.items()}
-        self._integrators = {}
+        self._integrators, self._maps = {}, {}
         self._lie = _lie_block(x, t, ode, slide_h, int(round(OUTPUT_DT / slide_h)),
                                self.box_idx, self.box_lo, self.box_hi)
         self.h_lie = slide_h
@@ -468,7 +468,7 @@ class _CtSolver:
     def _events_at(self, x, t):
         """Events that hold at the start state (CVODE only finds sign changes), handled."""
         for _ in range(MAX_EVENTS_PER_INTERVAL):
-            k, _, armed, kind = self._scan_one(x, t)
+            k, _, armed, kind = self._scan(x[None, :], np.array([t]))
             if k != 0:
                 self.armed = armed
                 return x
@@ -527,21 +527,6 @@ class _CtSolver:
             x, t = r1[-1], t0 + OUTPUT_DT
         return np.vstack(rows), np.concatenate(flags)
 
-    def _scan_one(self, x, t):
-        """_scan of the single row x at t, without building map Functions."""
-        k_box = 0 if np.min(np.minimum(x[self.box_idx] - self.box_lo, self.box_hi - x[self.box_idx])) < 0 else None
-        if k_box is not None:
-            return 0, 0, self.armed, "box"
-        if not self.jump:
-            return None, None, True, "mode"
-        if self.sliding:
-            a_p, a_m = (float(v) for v in self.a_fun(x, t))
-            return (0 if min(a_m, -a_p) < 0 else None), 0, self.armed, "mode"
-        s, b = (float(v) for v in self.s_fun(x, t))
-        g = self.sigma * s
-        armed = self.armed or g > b
-        return (0 if (g < 0 if armed else g < -b) else None), 0, armed, "mode"
-
     def _clip_outputs(self, X):
         """Outputs within CVODE's root-location tolerance before a bound crossing can lie
         outside the box by ~|rate| x 1e-14 s; they are projected onto it (the largest move
@@ -588,6 +573,14 @@ class _CtSolver:
                 self.stats[a] += int(st.get(b, 0))
         return X
 
+    def _mapped(self, fun, n):
+        """fun.map(n), built once per (function, n): building a map costs ~1 ms, more than
+        evaluating it on one row."""
+        key = (fun.name(), n)
+        if key not in self._maps:
+            self._maps[key] = fun.map(n)
+        return self._maps[key]
+
     def _indicator(self, X, T, kind="mode"):
         """Event function on rows X at times T (< 0: the event has happened), unbanded:
         kind "box": the smallest distance inside the projection box (< 0: a bound
@@ -597,9 +590,9 @@ class _CtSolver:
             Z = X[:, self.box_idx]
             return np.minimum(Z - self.box_lo, self.box_hi - Z).min(axis=1)
         if self.sliding:
-            a_p, a_m = self.a_fun.map(len(T))(X.T, T[None, :])
+            a_p, a_m = self._mapped(self.a_fun, len(T))(X.T, T[None, :])
             return np.minimum(np.array(a_m).ravel(), -np.array(a_p).ravel())
-        return self.sigma * np.array(self.s_fun.map(len(T))(X.T, T[None, :])[0]).ravel()
+        return self.sigma * np.array(self._mapped(self.s_fun, len(T))(X.T, T[None, :])[0]).ravel()
 
     def _scan(self, X, T):
         """(k, k0, armed, kind) of rows X at times T: the first row k where an event is
@@ -621,7 +614,7 @@ class _CtSolver:
             if neg.size:
                 k = k0 = int(neg[0])
         elif self.jump:
-            s, b = (np.array(v).ravel() for v in self.s_fun.map(len(T))(X.T, T[None, :]))
+            s, b = (np.array(v).ravel() for v in self._mapped(self.s_fun, len(T))(X.T, T[None, :]))
             g = self.sigma * s
             arm = np.full(len(T), self.armed)
             if not self.armed:
@@ -642,7 +635,7 @@ class _CtSolver:
         """Arming after rows X (no event among them)."""
         if not self.jump or self.sliding or self.armed:
             return self.armed
-        s, b = (np.array(v).ravel() for v in self.s_fun.map(len(T))(X.T, T[None, :]))
+        s, b = (np.array(v).ravel() for v in self._mapped(self.s_fun, len(T))(X.T, T[None, :]))
         return bool(np.any(self.sigma * s > b))
 
     def _project(self, xk):
