@@ -342,7 +342,7 @@ def run_scipy_comp(P, duration, rtol, atol, method="BDF"):
 
 # ----------------------------------------------------------------------------- piezoctl side
 def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False):
-    """(t, y, wall, nsteps): the timed call is piezoctl.simulate.simulate (model built once;
+    """(t, y, wall, solver stats): the timed call is piezoctl.simulate.simulate (model built once;
     its compiled core is built on the first call and kept with the model)."""
     from piezoctl.simulate import simulate
     w = time.perf_counter()
@@ -350,7 +350,7 @@ def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False):
     wall = time.perf_counter() - w
     if r.diverged or r.solver_failed:
         raise RuntimeError(f"piezoctl rtol={rtol:g}: diverged={r.diverged} {r.solver_message}")
-    return r.t, r.col("y"), wall, r.stats["nsteps"]
+    return r.t, r.col("y"), wall, r.stats
 
 
 def _err(t, y, t_ref, y_ref):
@@ -429,7 +429,7 @@ def main(argv=None):
     r_d, a_d = ct_tolerances(cfg, False)
     t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d)
     print(f"[baseline] piezoctl at its default (rtol {r_d:.0e} atol {a_d:.0e}): max|y-y_ref| = "
-          f"{_err(t_d, y_d, t_ref, y_ref):.2e}, {w_d:.2f} s, {n_d} cvodes steps")
+          f"{_err(t_d, y_d, t_ref, y_ref):.2e}, {w_d:.2f} s, {n_d['nsteps']} cvode steps")
     if a.no_comp:
         return 0
 
@@ -449,7 +449,7 @@ def main(argv=None):
     r_d, a_d = ct_tolerances(cfg, True)
     t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d, compensated=True)
     print(f"[compensated] piezoctl over the full 0-{a.duration:g} s at its default (rtol {r_d:.0e}): "
-          f"{w_d:.2f} s, {n_d} cvodes steps")
+          f"{w_d:.2f} s, {n_d['nsteps']} cvode steps")
     try:
         run_scipy_comp(Q, a.duration, 1e-9, 1e-11)
         print(f"[compensated] scipy BDF rtol 1e-9 over 0-{a.duration:g} s: completed")
@@ -470,13 +470,10 @@ def cold(cfg, M, duration):
             for comp in (False, True):
                 r, at = ct_tolerances(cfg, comp)
                 w_cold = run_piezoctl(cfg, M, duration, r, at, comp)[2]
-                t, y, w_warm, n = run_piezoctl(cfg, M, duration, r, at, comp)
-                from piezoctl.simulate import simulate
-                eng = simulate(cfg, compensated=comp, duration=0.01, progress=None, rtol=r, atol=at,
-                               model=M).stats["engine"]
+                t, y, w_warm, st = run_piezoctl(cfg, M, duration, r, at, comp)
                 print(f"[{'compensated' if comp else 'baseline'}] 0-{duration:g} s at the default rtol {r:.0e}, "
-                      f"engine {eng}: cold (codegen + gcc + run) {w_cold:.2f} s, warm {w_warm:.2f} s, "
-                      f"{n} steps")
+                      f"engine {st['engine']}: cold (codegen + gcc + run) {w_cold:.2f} s, warm {w_warm:.2f} s, "
+                      f"{st['nsteps']} steps")
         finally:
             if old is None:
                 os.environ.pop("PIEZOCTL_BUILD_CACHE")
@@ -485,8 +482,8 @@ def cold(cfg, M, duration):
 
 
 def _pz(cfg, M, duration, rtol, compensated=False):
-    t, y, w, n = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated)
-    return t, y, w, f"cvode steps {n}"
+    t, y, w, st = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated)
+    return t, y, w, f"cvode steps {st['nsteps']}"
 
 
 def _sp(P, duration, rtol, compensated=False):

@@ -252,6 +252,14 @@ def _eval_signals(sigf, names, t, X):
     return {k: sig[i] for i, k in enumerate(names)}, np.array(ref).T
 
 
+def _band(grad, x, rtol, atol):
+    """The integrator's resolution of s: a step accepted with WRMS local error <= 1 (weights
+    w = rtol|x| + atol) has |ds| <= |grad s . e| <= sqrt(n)*||grad s * w||_2 (Cauchy-Schwarz);
+    |s| below that is indistinguishable from 0 (~1e-4 V/s at rtol 1e-10: s amplifies y by
+    ~1e7 through y''). rtol/atol are numbers (CasADi engine) or symbols (compiled core)."""
+    return ca.sqrt(float(x.numel())) * ca.norm_2(grad.T * (rtol * ca.fabs(x) + atol))
+
+
 def _restart_indicators(M, x, t, labels, P):
     """v -+ v_s: where the field jumps with no mode change: the plant's Duhem g(v) (and the
     kink of f(v)) at |v| = v_s of p_plant, and, in the compensated loop, the k = 0 jump
@@ -390,12 +398,7 @@ class _CtSolver:
             # f_+ or f_- instead of running into a_- = a_+, where lambda is singular
             lam = ca.fmin(ca.fmax((a_m + SLIDE_KAPPA * s) / (a_m - a_p), 0), 1)
             fields = {"free": one_sided(sigma), "slide": f_m + lam * (f_p - f_m)}
-            # the integrator's resolution of s: a step accepted with WRMS local error <= 1
-            # (weights w = rtol|x| + atol) has |ds| <= |grad s . e| <= sqrt(n)*||grad s * w||_2
-            # (Cauchy-Schwarz); |s| below that is indistinguishable from 0 at these
-            # tolerances (~1e-4 V/s at rtol 1e-10: s amplifies y by ~1e7 through y'')
-            band = ca.sqrt(float(x.numel())) * ca.norm_2(grad.T * (rtol * ca.fabs(x) + atol))
-            self.s_fun = ca.Function("s", [x, t], num([s, band]))
+            self.s_fun = ca.Function("s", [x, t], num([s, _band(grad, x, rtol, atol)]))
             # projection onto s = target, smallest in the integrator's error norm: each
             # Newton step moves x by w*grad (target - s)/(grad.w.grad), w = (rtol|x| + atol)^2
             target, xn = ca.SX.sym("target"), x
@@ -432,7 +435,7 @@ class _CtSolver:
         rt, at = ca.SX.sym("rtol"), ca.SX.sym("atol")
         p = ca.vertcat(sigma, rt, at, P.sym)
         if self.jump:
-            band = ca.sqrt(float(x.numel())) * ca.norm_2(ca.jacobian(s, x).T * (rt * ca.fabs(x) + at))
+            band = _band(ca.jacobian(s, x), x, rt, at)
         bounds = _bounds(P.ctrl, labels)     # the box in the parameter symbols, as _adaptive_bounds
         box = ca.vertcat(*[c for k, (lo, hi) in bounds.items()
                            for c in (x[labels.index(k)] - lo, hi - x[labels.index(k)])])
