@@ -23,11 +23,19 @@ import numpy as np
 
 from piezoctl.codegen import host
 
-DRIVER = Path(__file__).with_name("templates") / "ct_cvode_driver.c"
-LIBS = ("-lsundials_cvode", "-lsundials_nvecserial", "-lsundials_sunmatrixdense", "-lm")
+#: the two integrators of the same generated fields, one interface (pz_ct_*): "bdf", the
+#: driver's own variable-order BDF (NDF), needs nothing but gcc; "cvode", SUNDIALS CVODE
+#: (Debian libsundials-dev), kept as an independent second integrator
+CORES = {
+    "bdf": (Path(__file__).with_name("templates") / "ct_bdf_driver.c", ("-lm",)),
+    "cvode": (Path(__file__).with_name("templates") / "ct_cvode_driver.c",
+              ("-lsundials_cvode", "-lsundials_nvecserial", "-lsundials_sunmatrixdense", "-lm")),
+}
 #: -O1 for the generated fields: long straight-line code, where -O2 compiles several
 #: times longer (docs/performance.md); -O2 for the driver's LU loops
 OPT, DRIVER_OPT = "-O1", "-O2"
+#: the dense LU both drivers include
+LU_HEADER = Path(__file__).with_name("templates") / "ct_dense_lu.h"
 NAMES = ("ct_f0", "ct_J0", "ct_g0", "ct_f1", "ct_J1", "ct_g1", "ct_sig")
 #: pz_ct_run status codes
 DONE, EVENT, BAD_OUTPUT = 0, 1, 2
@@ -49,32 +57,34 @@ def functions(t, x, p, modes: dict, signals) -> dict:
     return funs
 
 
-def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int, nrs: int) -> list[Path]:
+def _emit(funs, workdir: Path, nx: int, nbox2: int, ng: int, nrs: int, nclamp: int) -> list[Path]:
     cg = ca.CodeGenerator("ct_fields.c", dict(with_header=True))
     for name in NAMES:
         cg.add(funs[name])
     cg.generate(str(workdir) + os.sep)
     (workdir / "ct_config.h").write_text(
         f"#define PZ_NX {nx}\n#define PZ_NBOX2 {nbox2}\n#define PZ_NG {ng}\n"
-        f"#define PZ_NP {funs['ct_f0'].nnz_in(2)}\n#define PZ_NRS {nrs}\n"
+        f"#define PZ_NP {funs['ct_f0'].nnz_in(2)}\n#define PZ_NRS {nrs}\n#define PZ_NCLAMP {nclamp}\n"
         f"#define PZ_NSIG {funs['ct_sig'].nnz_out(0)}\n#define PZ_NREF {funs['ct_sig'].nnz_out(1)}\n")
     return [workdir / "ct_fields.c", workdir / "ct_config.h", workdir / "ct_fields.h"]
 
 
-def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int) -> Path:
+def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int, core: str = "bdf", nclamp: int = 0) -> Path:
     """Generate and compile the fields of *modes*, and *signals* ((signal, reference)
-    expressions, evaluated over the outputs), with the driver; returns the cached .so."""
+    expressions, evaluated over the outputs), with the driver of *core* (CORES); returns
+    the cached .so. p = [sigma, rtol, atol, nclamp clamps, the model's parameters]."""
     if not host.have(host.CC):
         raise NativeUnavailable(f"{host.CC} not found")
-    inc = os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE")
-    if not Path(inc or "/usr/include", "cvode", "cvode.h").exists():
+    DRIVER, LIBS = CORES[core]
+    inc = os.environ.get("PIEZOCTL_SUNDIALS_INCLUDE") if core == "cvode" else None
+    if core == "cvode" and not Path(inc or "/usr/include", "cvode", "cvode.h").exists():
         raise NativeUnavailable("SUNDIALS CVODE headers not found (Debian: apt-get install libsundials-dev)")
     with tempfile.TemporaryDirectory(prefix="piezoctl-ct-") as d:
         work = Path(d)
         funs = functions(t, x, p, modes, signals)
-        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel()), nrs) + [DRIVER]
-        base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", *([f"-I{inc}"] if inc else [])]
-        key = [c for c in base if c != f"-I{work}"] + [OPT, DRIVER_OPT, *LIBS]   # not the temp dir
+        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel()), nrs, nclamp) + [DRIVER, LU_HEADER]
+        base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", f"-I{LU_HEADER.parent}", *([f"-I{inc}"] if inc else [])]
+        key = [c for c in base if not c.startswith("-I")] + ([f"-I{inc}"] if inc else []) + [core, OPT, DRIVER_OPT, *LIBS]   # not the temp dir
         h = hashlib.sha256(" ".join(key).encode())
         for s in srcs:
             h.update(s.read_bytes())
@@ -85,9 +95,9 @@ def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int) -> Path:
         try:
             host.run([*base, OPT, "-c", work / "ct_fields.c", "-o", work / "fields.o"], "compile of ct_fields.c")
             host.run([*base, DRIVER_OPT, "-Wall", "-Wextra", "-c", DRIVER, "-o", work / "driver.o"],
-                     "compile of ct_cvode_driver.c")
+                     f"compile of {DRIVER.name}")
             host.run([host.CC, "-shared", work / "fields.o", work / "driver.o", "-o", tmp, *LIBS],
-                     "link of the CVODE simulator core")
+                     f"link of the {core} simulator core")
         except host.BuildError as e:
             lines = str(e).splitlines()
             why = next((ln.strip() for ln in lines if "error" in ln or "warning" in ln), "")
@@ -101,7 +111,7 @@ class NativeCt:
 
     def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, par, nrs,
                  maxord=5, dgmax=0.3, msbp=20, maxcor=3):
-        """par: the values of p after [sigma, rtol, atol] (the model's parameters)."""
+        """par: the values of p after [sigma, rtol, atol, clamps] (the model's parameters)."""
         self.lib = ctypes.CDLL(str(so))
         self.nx, self.nbox2 = nx, nbox2
         L = self.lib
@@ -115,7 +125,7 @@ class NativeCt:
         L.pz_ct_run.restype = ctypes.c_int
         L.pz_ct_run.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_double, ctypes.c_int, ctypes.c_int,
                                 ctypes.c_double, dp, ctypes.c_double, ctypes.c_double, ctypes.c_int,
-                                ctypes.c_double, ctypes.c_double, dp, dp, dp, ip, ip, ip, lp]
+                                ctypes.c_double, ctypes.c_double, dp, dp, dp, ip, ip, ip, lp, dp]
         L.pz_ct_signals.restype = ctypes.c_int
         L.pz_ct_signals.argtypes = [ctypes.c_void_p, ctypes.c_int, dp, dp, dp, dp]
         self.nsig, self.nref = (int(ctypes.c_int.in_dll(L, n).value) for n in ("pz_nsig", "pz_nref"))
@@ -128,13 +138,15 @@ class NativeCt:
         self._which, self._status = np.zeros(nbox2 + 2 + nrs, np.int32), np.zeros(2, np.int32)
         self.stats = np.zeros(9, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its, arms
 
-    def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim):
-        """(X[k x nx], status, t_ev, x_ev, which, armed) of one pz_ct_run call."""
+    def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim, clamp):
+        """(X[k x nx], status, t_ev, x_ev, which, armed) of one pz_ct_run call (clamp: the
+        box mode of each projected state, -1 / 0 / +1)."""
         X = np.empty((nout, self.nx))
         k = self.lib.pz_ct_run(self.h, int(mode), float(sigma), int(armed), int(cont), float(t0),
                                np.ascontiguousarray(x0, dtype=float), float(t_first), float(dt), int(nout),
                                float(t_stop), float(ylim), X, self._t_ev, self._x_ev, self._which,
-                               self._status[:1], self._status[1:], self.stats)
+                               self._status[:1], self._status[1:], self.stats,
+                               np.ascontiguousarray(clamp, dtype=float))
         return (X[:k], int(self._status[0]), float(self._t_ev[0]), self._x_ev.copy(), self._which.copy(),
                 bool(self._status[1]))
 

@@ -77,6 +77,8 @@ NEWTON_COEFF = 1e-3
 #: further CVODE settings of the compiled core (codegen.native_ct.NativeCt); maxcor 5
 #: (default 3): with the tighter Newton test, fewer convergence failures (142 vs 187)
 NATIVE_OPTS = dict(maxord=5, dgmax=0.3, msbp=20, maxcor=5)
+#: the engine names in the stats of the two compiled cores (codegen.native_ct.CORES)
+NATIVE_ENGINES = {"bdf": "native-bdf", "cvode": "sundials-cvode"}
 #: output intervals of the first CVODES call after an event; each clean call doubles
 #: the length up to the chunk (an event discards the rest of a call)
 SHORT_CHUNK = 8
@@ -246,6 +248,19 @@ def _ct_setup(M, compensated, P=None):
     return x, t, ode, x0, labels, ca.vertcat(*sig), ref, names
 
 
+def _ct_locked(M, compensated, P, x, t):
+    """(ode, rho, clamp): the loop's right-hand side with the projection locked
+    (symbolic.model._locked_projection) and the raw rates of the projected states, in x,
+    t, the parameter symbols and clamp (a symbol per state: -1 held on its lower bound, 0
+    free, +1 held on its upper bound)."""
+    t_, ref = _ref_fun(M, P)
+    ref = ca.substitute(ref, t_, t)
+    clamp = ca.SX.sym("clamp", x.numel())
+    name = "closed_loop_ct_locked" if compensated else "baseline_ct_locked"
+    ode, rho = M.functions[name](x, ref, P.pc, P.pp, clamp)
+    return ode, rho, clamp
+
+
 def _eval_signals(sigf, names, t, X):
     sig, ref = sigf.map(len(t))(t[None, :], X.T)
     sig = np.array(sig)
@@ -275,15 +290,17 @@ def _restart_indicators(M, x, t, labels, P):
     return ca.vertcat(*[v - sg * lv for lv in levels for sg in (1, -1)])
 
 
-def _switching_function(M, x, t, labels, P):
+def _switching_function(M, x, t, labels, P, clamp=None):
     """s(x, t) = v'_nn, the k = 0 jump unit's switching variable, from the model's own
     blocks (closed_loop_ct_signals, then the compensator with F_2_hat = 0), and the state
-    component it is affine in (tau_hat: ds/dtau_hat = -mu_hat*k_b, a function of mu_hat only)."""
+    component it is affine in (tau_hat: ds/dtau_hat = -mu_hat*k_b, a function of mu_hat only).
+    With clamp (a symbol per state), the signals of the locked projection."""
     F = M.functions
     t_, ref = _ref_fun(M, P)
     ref = ca.substitute(ref, t_, t)
-    sig = F["closed_loop_ct_signals"](x, ref, P.pc, P.pp)
-    out = dict(zip(F["closed_loop_ct_signals"].name_out(), sig))
+    name = "closed_loop_ct_signals" + ("_locked" if clamp is not None else "")
+    sig = F[name](x, ref, P.pc, P.pp, *([] if clamp is None else [clamp]))
+    out = dict(zip(F[name].name_out(), sig))
     k_b = P.ctrl("k_b")
     i_mu, i_th = labels.index("mu_hat"), labels.index("tau_hat")
     s = F["compensator"](x[i_mu], k_b, out["tau_pd"], x[i_th], out["tau_pd_dot"], 0, out["r_p"])[0]
@@ -291,6 +308,38 @@ def _switching_function(M, x, t, labels, P):
     if ca.depends_on(ds, x[i_th]):
         raise RuntimeError("v'_nn is not affine in tau_hat: the one-sided fields need another shift")
     return s, ds, i_th
+
+
+def _hybrid_fields(ode, x, t, s, ds, i_th, sigma, P, extra=None, aux=None):
+    """({"free": f_sigma, "slide": Filippov field}, a_+, a_-, grad s) of the right-hand
+    side ode with the switching function s (affine in x[i_th], ds = ds/dx[i_th]); see
+    _CtSolver. extra: further symbols of ode (the clamps of the locked projection); aux:
+    further rows (the raw rates) carried through the same one-sided and Filippov
+    combinations, below the field's rows of each result."""
+    n = x.numel()
+    if aux is not None:
+        ode = ca.vertcat(ode, aux)
+    e = ca.DM.zeros(n)
+    e[i_th] = 1.0
+    q = ca.vertcat(P.sym, *([] if extra is None else [extra]))
+    f_x = ca.Function("f", [x, t, q], [ode])
+    df_th = ca.Function("df_dtau_hat", [x, t, q], [ca.jtimes(ode, x, e)])
+
+    def one_sided(sg):
+        d = sg * ca.fmax(0, JUMP_EPS - sg * s)   # s shift that puts the state on side sg
+        xs = x + e * (d / ds)
+        return f_x(xs, t, q) - df_th(xs, t, q) * (d / ds)
+
+    f_p, f_m = one_sided(1), one_sided(-1)
+    grad, s_t = ca.jacobian(s, x), ca.jacobian(s, t)
+    a_p, a_m = ca.mtimes(grad, f_p[:n]) + s_t, ca.mtimes(grad, f_m[:n]) + s_t
+    # lambda makes ds/dt = -SLIDE_KAPPA*s: 0 on the surface (Filippov), and the
+    # drift of s off it (local errors, amplified ~1e7 from y into s) decays
+    # clamped to [0, 1]: inside the sliding region it is there anyway, and past an
+    # exit (detected on the output grid) the field continues as the exit side's
+    # f_+ or f_- instead of running into a_- = a_+, where lambda is singular
+    lam = ca.fmin(ca.fmax((a_m + SLIDE_KAPPA * s) / (a_m - a_p), 0), 1)
+    return {"free": one_sided(sigma), "slide": f_m + lam * (f_p - f_m)}, a_p, a_m, grad
 
 
 class _CtSolver:
@@ -345,11 +394,12 @@ class _CtSolver:
             self.sigma = 1.0 if float(self.s_fun(self.x0, 0.0)[0]) >= 0 else -1.0
         self.t_end, self.ylim = math.inf, math.inf
         self._cont = False
+        self.clamp = np.zeros(len(self.box_idx))     # the native core's box mode (_clamps)
         # each solver its own CVODE instance on the shared, cached library: runs may interleave
         from piezoctl.codegen import native_ct
         self.native = native_ct.NativeCt(*self._native_args, **NATIVE_OPTS) if self._native_args else None
         self._native_seen = self.native.stats.copy() if self.native else None
-        self.stats = dict(engine="sundials-cvode" if self.native else "casadi-cvodes", nsteps=0, nfevals=0,
+        self.stats = dict(engine=self.core_name if self.native else "casadi-cvodes", nsteps=0, nfevals=0,
                           njacevals=0, netfails=0, nncfails=0, cvodes_calls=0,
                           failed_cvodes_calls=0, projection_events=0, jump_crossings=0,
                           sliding_entries=0, sliding_exits=0, event_location_calls=0,
@@ -378,26 +428,7 @@ class _CtSolver:
         fields = {"free": ode_p}
         if compensated:
             s, ds, i_th = _switching_function(M, x, t, labels, P)
-            e = ca.DM.zeros(x.numel())
-            e[i_th] = 1.0
-            f_x = ca.Function("f", [x, t, P.sym], [ode_p])
-            df_th = ca.Function("df_dtau_hat", [x, t, P.sym], [ca.jtimes(ode_p, x, e)])
-
-            def one_sided(sg):
-                d = sg * ca.fmax(0, JUMP_EPS - sg * s)   # s shift that puts the state on side sg
-                xs = x + e * (d / ds)
-                return f_x(xs, t, P.sym) - df_th(xs, t, P.sym) * (d / ds)
-
-            f_p, f_m = one_sided(1), one_sided(-1)
-            grad, s_t = ca.jacobian(s, x), ca.jacobian(s, t)
-            a_p, a_m = ca.mtimes(grad, f_p) + s_t, ca.mtimes(grad, f_m) + s_t
-            # lambda makes ds/dt = -SLIDE_KAPPA*s: 0 on the surface (Filippov), and the
-            # drift of s off it (local errors, amplified ~1e7 from y into s) decays
-            # clamped to [0, 1]: inside the sliding region it is there anyway, and past an
-            # exit (detected on the output grid) the field continues as the exit side's
-            # f_+ or f_- instead of running into a_- = a_+, where lambda is singular
-            lam = ca.fmin(ca.fmax((a_m + SLIDE_KAPPA * s) / (a_m - a_p), 0), 1)
-            fields = {"free": one_sided(sigma), "slide": f_m + lam * (f_p - f_m)}
+            fields, a_p, a_m, grad = _hybrid_fields(ode_p, x, t, s, ds, i_th, sigma, P)
             self.s_fun = ca.Function("s", [x, t], num([s, _band(grad, x, rtol, atol)]))
             # projection onto s = target, smallest in the integrator's error norm: each
             # Newton step moves x by w*grad (target - s)/(grad.w.grad), w = (rtol|x| + atol)^2
@@ -409,8 +440,7 @@ class _CtSolver:
             self.onto_fun = ca.Function("onto", [x, t, target], num([xn]))
             self.err_weight = lambda v: rtol * np.abs(v) + atol
             self.a_fun = ca.Function("a_pm", [x, t], num([a_p, a_m]))
-        self._native_args = self._native_core(x, t, sigma, fields, locals().get("s"), locals().get("a_p"),
-                                        locals().get("a_m"), rtol, atol, engine, P, (sig_p, ref_p), labels, M)
+        self._native_args = self._native_core(x, t, sigma, rtol, atol, engine, P, (sig_p, ref_p), labels, M)
         E = ca.SX(0, 1)
         self.dae = {m: ca.Function(f"ct_{m}", [tau, x, E, ca.vertcat(t_off, dt, sigma), E],
                                    [dt * ca.substitute(num(rhs), t, t_off + tau * dt), E, E, E],
@@ -421,44 +451,103 @@ class _CtSolver:
         self.h_lie = slide_h
 
     # -- native core
-    def _native_core(self, x, t, sigma, fields, s, a_p, a_m, rtol, atol, engine, P, signals, labels, M):
-        """The compiled CVODE core over the same fields (codegen.native_ct): the arguments of
-        its NativeCt, or None.
+    def _native_core(self, x, t, sigma, rtol, atol, engine, P, signals, labels, M):
+        """The compiled core (codegen.native_ct) on the hybrid fields of the loop with its
+        projection locked (_ct_locked): the arguments of its NativeCt, or None.
 
-        engine "auto": native when SUNDIALS and gcc are there, else CasADi's CVODES
-        (a one-line note on stderr); "native": required; "casadi": never."""
+        The box is a mode like the side of s: clamp c_j per projected state (-1 held on
+        its lower bound, 0 free, +1 held on its upper bound), a run-time input set at
+        every restart (_clamps). A free state's rate is its raw rate also past a bound, so
+        an implicit step never meets the jump of the projection (where the bound is a
+        few ulp away it has no solution at all: the integrator's step collapses); the
+        event is the bound crossed (x - lo or hi - x turning negative), then the state
+        is clipped and held. A held state's event is its raw rate turning inward.
+
+        engine "auto": the BDF core where gcc is there, else CasADi's CVODES (a one-line
+        note on stderr); "native": the BDF core, required; "cvode": the SUNDIALS CVODE
+        core, required; "casadi": never."""
         if engine == "casadi":
             return None
         from piezoctl.codegen import native_ct
         # the tolerances enter only the band of the crossing test; as parameters, one
         # compiled core serves every tolerance
         rt, at = ca.SX.sym("rtol"), ca.SX.sym("atol")
-        p = ca.vertcat(sigma, rt, at, P.sym)
+        nb = len(self.box_idx)
+        c = ca.SX.sym("clamp", nb)
+        ode_l, rho_l, clamp_all = _ct_locked(M, self.jump, P, x, t)
+        c_all = ca.SX.zeros(x.numel())
+        for j, k in enumerate(self.box_idx):
+            c_all[int(k)] = c[j]
+        ode_l, rho_l = ca.substitute([ode_l, rho_l[self.box_idx.tolist()]], [clamp_all], [c_all])
+        p = ca.vertcat(sigma, rt, at, c, P.sym)
+        n = x.numel()
         if self.jump:
-            band = _band(ca.jacobian(s, x), x, rt, at)
+            s, ds, i_th = _switching_function(M, x, t, labels, P, clamp=c_all)
+            aug, a_p, a_m, grad = _hybrid_fields(ode_l, x, t, s, ds, i_th, sigma, P, extra=c, aux=rho_l)
+            fields = {m: f[:n] for m, f in aug.items()}
+            raw = {m: f[n:] for m, f in aug.items()}
+            band = _band(grad, x, rt, at)
+        else:
+            fields, raw = {"free": ode_l}, {"free": rho_l}
         bounds = _bounds(P.ctrl, labels)     # the box in the parameter symbols, as _adaptive_bounds
-        box = ca.vertcat(*[c for k, (lo, hi) in bounds.items()
-                           for c in (x[labels.index(k)] - lo, hi - x[labels.index(k)])])
+        lohi = [bounds[labels[int(k)]] for k in self.box_idx]
+
+        def box(rho):
+            """[x - lo, hi - x] of each free state, [-rho, 1] / [1, rho] of one held on its
+            lower / upper bound (rho: its raw rate in the mode's field)."""
+            out = []
+            for j, k in enumerate(self.box_idx):
+                k = int(k)
+                lo, hi = lohi[j]
+                out += [ca.if_else(c[j] == 0, x[k] - lo, ca.if_else(c[j] < 0, -rho[j], 1)),
+                        ca.if_else(c[j] == 0, hi - x[k], ca.if_else(c[j] > 0, rho[j], 1))]
+            return ca.vertcat(*out)
+
         rs = _restart_indicators(M, x, t, labels, P)
         one = ca.SX.ones(3)
+        m1 = "slide" if self.jump else "free"
+        f0, f1, r0, r1 = fields["free"], fields[m1], raw["free"], raw[m1]
         # every indicator signals its event by turning negative (one root direction for all):
         # the arm indicator is band - sigma*s (armed once sigma*s rises above the band)
-        modes = {0: (fields["free"], ca.vertcat(box, ca.vertcat(sigma * s, sigma * s + band, band - sigma * s)
-                                                if self.jump else one, rs))}
-        modes[1] = (fields["slide"] if self.jump else fields["free"],
-                    ca.vertcat(box, ca.vertcat(a_m, -a_p) if self.jump else one[:2], rs))
-        nbox2 = 2 * len(self.box_idx)
+        modes = {0: (f0, ca.vertcat(box(r0), ca.vertcat(sigma * s, sigma * s + band, band - sigma * s)
+                                    if self.jump else one, rs))}
+        modes[1] = (f1, ca.vertcat(box(r1), ca.vertcat(a_m, -a_p) if self.jump else one[:2], rs))
+        # the raw rates of the projected states per mode, for _clamps
+        self.rho_fun = {m: ca.Function(f"rho{m}", [x, t, sigma, c], P.numeric([r]))
+                        for m, r in ((0, r0), (1, r1))}
+        nbox2 = 2 * nb
+        core = "cvode" if engine == "cvode" else "bdf"
         try:
-            so = native_ct.build(t, x, p, modes, nbox2, signals, rs.numel())
+            so = native_ct.build(t, x, p, modes, nbox2, signals, rs.numel(), core, nclamp=nb)
             args = (so, x.numel(), nbox2, self.jump, rtol, atol, self.max_steps, NEWTON_COEFF, P.val, rs.numel())
             native_ct.NativeCt(*args, **NATIVE_OPTS)      # fails here, not later, if the core cannot start
+            self.core_name = NATIVE_ENGINES[core]
             return args
         except native_ct.NativeUnavailable as e:
-            if engine == "native":
+            if engine != "auto":
                 raise
-            print(f"piezoctl simulate: native CVODE core unavailable ({e}); using CasADi's CVODES",
+            print(f"piezoctl simulate: native {core} core unavailable ({e}); using CasADi's CVODES",
                   file=sys.stderr)
             return None
+
+    def _clamps(self, x, t):
+        """The clamp of each projected state at a restart: held (-1 / +1) where it is on its
+        lower / upper bound and its released rate points out, else free (0). The rates
+        of the held states enter the others' (theta_p_hat's through tau_pd'), so this is
+        iterated to a fixed point (at most one pass per state)."""
+        c = np.zeros(len(self.box_idx))
+        z = x[self.box_idx]
+        at_lo, at_hi = z <= self.box_lo, z >= self.box_hi
+        if not (at_lo.any() or at_hi.any()):
+            return c
+        f = self.rho_fun[1 if self.sliding else 0]
+        for _ in range(len(c) + 1):
+            rho = np.array(f(x, t, self.sigma, c)).ravel()
+            new = np.where(at_lo & (rho < 0), -1.0, np.where(at_hi & (rho > 0), 1.0, 0.0))
+            if np.array_equal(new, c):
+                break
+            c = new
+        return c
 
     def _native_stats(self):
         st = self.native.stats
@@ -493,12 +582,13 @@ class _CtSolver:
             try:
                 if not cont:
                     x = self._events_at(x, t)
+                    self.clamp = self._clamps(x, t)
             except RuntimeError:
                 X, status = np.zeros((0, x.size)), -1000
             else:
                 X, status, t_ev, x_ev, which, self.armed = self.native.run(
                     1 if self.sliding else 0, self.sigma, self.armed, cont, t, x,
-                    tk + j * OUTPUT_DT, OUTPUT_DT, n - j + 1, self.t_end, self.ylim)
+                    tk + j * OUTPUT_DT, OUTPUT_DT, n - j + 1, self.t_end, self.ylim, self.clamp)
                 self._native_stats()
             if len(X):
                 X = self._clip_outputs(X)

@@ -61,8 +61,16 @@ def _network(C, X, V_2, n_jump, tau_pd, v_dot_nn):
     return Theta, network.F2_hat(X["W_hat"], Theta)
 
 
-def continuous_rhs(C, P, X, XP, ref, V_2, n_jump):
+def _projection(proj):
+    """proj(name, theta, rho, lo, hi) -> rate: the projection (32)/(45) by default; the
+    simulator passes a locked one (piezoctl.simulate: the face a state is held on is a
+    mode, switched at located events, so an implicit step never sees the jump)."""
+    return proj or (lambda name, theta, rho, lo, hi: laws.projected(theta, rho, lo, hi))
+
+
+def continuous_rhs(C, P, X, XP, ref, V_2, n_jump, proj=None):
     """d/dt of (plant state XP, controller state X); returns (dXP, dX, signals)."""
+    proj = _projection(proj)
     y, y_dot, tau_pr = XP["y"], XP["y_dot"], XP["tau_pr"]
     y_d, y_d_dot, y_d_ddot, y_d_dddot = (ref[i] for i in range(4))
     y_ddot = plant.plant_acceleration(y, y_dot, tau_pr, P["m"], P["b"], P["k"], P["c"])
@@ -70,8 +78,8 @@ def continuous_rhs(C, P, X, XP, ref, V_2, n_jump):
     e_p_ddot = y_d_ddot - y_ddot
     r_p_dot = e_p_ddot + C["lambda_p"] * s["e_p_dot"]
     Y_dot = tracking.regressor_rate(y_dot, y_d_ddot, y_d_dddot, s["e_p_dot"], e_p_ddot, C["lambda_p"])
-    theta_dot = laws.projected(X["theta_p_hat"], laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]),
-                               C["theta_p_min"], C["theta_p_max"])
+    theta_dot = proj("theta_p_hat", X["theta_p_hat"], laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]),
+                     C["theta_p_min"], C["theta_p_max"])
     t_pd_dot = controller.tau_pd_rate(r_p_dot, s["Y"], Y_dot, X["theta_p_hat"], theta_dot, C["k_pd"])
     v_dot_nn = compensator.v_dot_before_network(X["mu_hat"], C["k_b"], s["tau_pe"], t_pd_dot, s["r_p"])
     Theta, F2 = _network(C, X, V_2, n_jump, s["tau_pd"], v_dot_nn)
@@ -83,10 +91,10 @@ def continuous_rhs(C, P, X, XP, ref, V_2, n_jump):
     dX = dict(
         y_hat=y_hat_dot, tau_hat=tau_hat_dot, theta_p_hat=theta_dot,
         W_hat=laws.W_hat_rate(Theta, X["W_hat"], s["tau_pe"], C["Gamma"], C["k_p1"]),
-        mu_hat=laws.projected(X["mu_hat"], laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]),
-                              C["mu_min"], C["mu_max"]),
-        K_a_hat=laws.projected(X["K_a_hat"], laws.K_a_hat_raw_rate(s["tau_pe"], S, X["mu_hat"], C["gamma"]),
-                               C["K_a_hat_min"], C["K_a_hat_max"]),
+        mu_hat=proj("mu_hat", X["mu_hat"], laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]),
+                    C["mu_min"], C["mu_max"]),
+        K_a_hat=proj("K_a_hat", X["K_a_hat"], laws.K_a_hat_raw_rate(s["tau_pe"], S, X["mu_hat"], C["gamma"]),
+                     C["K_a_hat_min"], C["K_a_hat_max"]),
         v=v_dot)
     dXP = dict(y=y_dot, y_dot=y_ddot, tau_pr=tau_dot)
     sig = dict(s, tau_pd_dot=t_pd_dot, v_dot=v_dot, F2_hat=F2, Theta=Theta, S=S,
@@ -94,12 +102,13 @@ def continuous_rhs(C, P, X, XP, ref, V_2, n_jump):
     return dXP, dX, sig
 
 
-def baseline_rhs(C, P, XB, ref):
+def baseline_rhs(C, P, XB, ref, proj=None):
     """'Without compensator' loop: the same (44)-(45) driving v = tau_pd directly.
 
     No observer, no network, no compensator; tau_pd' (hence v') from the plant
     state as in continuous_rhs. States: plant (y, y', tau_pr) and theta_p_hat.
     """
+    proj = _projection(proj)
     y, y_dot, tau_pr = XB["y"], XB["y_dot"], XB["tau_pr"]
     y_d, y_d_dot, y_d_ddot, y_d_dddot = (ref[i] for i in range(4))
     y_ddot = plant.plant_acceleration(y, y_dot, tau_pr, P["m"], P["b"], P["k"], P["c"])
@@ -107,8 +116,8 @@ def baseline_rhs(C, P, XB, ref):
     Y = tracking.regressor(y, y_d_dot, y_d_ddot, e_p, e_p_dot, C["lambda_p"])
     e_p_ddot = y_d_ddot - y_ddot
     Y_dot = tracking.regressor_rate(y_dot, y_d_ddot, y_d_dddot, e_p_dot, e_p_ddot, C["lambda_p"])
-    theta_dot = laws.projected(XB["theta_p_hat"], laws.theta_p_hat_raw_rate(Y, r_p, C["beta"]),
-                               C["theta_p_min"], C["theta_p_max"])
+    theta_dot = proj("theta_p_hat", XB["theta_p_hat"], laws.theta_p_hat_raw_rate(Y, r_p, C["beta"]),
+                     C["theta_p_min"], C["theta_p_max"])
     v = controller.tau_pd(r_p, Y, XB["theta_p_hat"], C["k_pd"])
     v_dot = controller.tau_pd_rate(e_p_ddot + C["lambda_p"] * e_p_dot, Y, Y_dot,
                                    XB["theta_p_hat"], theta_dot, C["k_pd"])

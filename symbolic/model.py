@@ -116,6 +116,24 @@ def _V2_matrix(Cs, n_sigmoid):
     return ca.reshape(Cs["V_2"], network.N_INPUTS + 1, n_sigmoid)
 
 
+def _locked_projection(layout, clamp):
+    """The projection of (32)/(45) with its face as a mode: the rate is rho where the
+    state is free (clamp 0), also past a bound, and 0 where it is held on one (clamp
+    -1: lower, +1: upper). Proj(theta, rho) is the locked rate of the clamp that
+    piezoctl.simulate sets at each located event: held where theta is on a bound and rho
+    points out, else free. clamp: one entry per element of *layout*. Returns (proj
+    hook for closed_loop, rho(): the raw rates in layout order, 0 where not projected)."""
+    c, raw = layout.split(clamp), {}
+
+    def proj(name, theta, rho, lo, hi):
+        raw[name] = rho
+        return (1 - c[name] * c[name]) * rho
+
+    def rho():
+        return ca.vertcat(*[raw.get(k, ca.SX.zeros(n)) for k, n in layout.fields])
+    return proj, rho
+
+
 def _dict_vec(layout, d):
     return ca.vertcat(*[d[k] for k, _ in layout.fields])
 
@@ -248,7 +266,26 @@ def build_model(cfg):
         "closed_loop_ct_signals", [x_cl, ref4, pc, pp], [sig[k] for k in outs],
         ["x", "ref", "p_ctrl", "p_plant"], outs)
 
+    # the same loops with the projection locked (_locked_projection): clamp in {-1, 0, +1}
+    # per state element (held on its lower bound, free, held on its upper bound)
+    clamp = ca.SX.sym("clamp", x_cl.numel())
+    lp, rho = _locked_projection(LXc, clamp[LXP.size:])
+    dXPl, dXCl, sigl = closed_loop.continuous_rhs(C, P, XC, XP, ref4, V2s, n_jump, proj=lp)
+    F["closed_loop_ct_locked"] = ca.Function(
+        "closed_loop_ct_locked", [x_cl, ref4, pc, pp, clamp],
+        [ca.vertcat(_dict_vec(LXP, dXPl), _dict_vec(LXc, dXCl)), ca.vertcat(ca.SX.zeros(LXP.size), rho())],
+        ["x", "ref", "p_ctrl", "p_plant", "clamp"], ["x_dot", "rho"])
+    F["closed_loop_ct_signals_locked"] = ca.Function(
+        "closed_loop_ct_signals_locked", [x_cl, ref4, pc, pp, clamp], [sigl[k] for k in outs],
+        ["x", "ref", "p_ctrl", "p_plant", "clamp"], outs)
+
     xb, XB = LXB.sym()
+    clamp_b = ca.SX.sym("clamp", xb.numel())
+    lp, rho = _locked_projection(LXB, clamp_b)
+    dXBl, _ = closed_loop.baseline_rhs(C, P, XB, ref4, proj=lp)
+    F["baseline_ct_locked"] = ca.Function("baseline_ct_locked", [xb, ref4, pc, pp, clamp_b],
+                                          [_dict_vec(LXB, dXBl), rho()], ["x", "ref", "p_ctrl", "p_plant", "clamp"],
+                                          ["x_dot", "rho"])
     dXB, bsig = closed_loop.baseline_rhs(C, P, XB, ref4)
     F["baseline_ct"] = ca.Function("baseline_ct", [xb, ref4, pc, pp], [_dict_vec(LXB, dXB)],
                                    ["x", "ref", "p_ctrl", "p_plant"], ["x_dot"])

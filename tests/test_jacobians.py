@@ -121,10 +121,15 @@ def nominal(name):
             out[n] = PC[n]
         elif n in PP:
             out[n] = PP[n]
-    if name in ("closed_loop_ct", "closed_loop_ct_signals"):
+    if name.startswith("closed_loop_ct"):
         out.update(x=np.concatenate([x_plant(), x_ctrl("x_ctrl_ct")]), ref=ref_at(0.3, 4))
-    elif name in ("baseline_ct", "baseline_ct_signals"):
+    elif name.startswith("baseline_ct"):
         out.update(x=x_base(), ref=ref_at(0.3, 4))
+    if "clamp" in [f.name_in(i) for i in range(f.n_in())]:
+        # the locked projection (simulator): one state held on its lower bound, one on its upper
+        c = np.zeros(f.size1_in(f.index_in("clamp")))
+        c[-1], c[-2] = -1.0, 1.0
+        out["clamp"] = c
     elif name == "controller_step":
         out.update(x=x_ctrl(), meas=[SIG["y"], SIG["y_dot"]], ref=ref_at(0.3, 3))
     elif name == "controller_step_eff":
@@ -216,6 +221,9 @@ def random_point(name, data):
             point[key] = lo + _vector(data, 3, 0, 1, key) * (hi - lo)
         elif key in PC or key in PP:  # a scalar parameter of a block: positive, scaled
             point[key] = point[key] * data.draw(st.floats(0.5, 2.0), label=key)
+        elif key == "clamp":  # each state free or held on either bound
+            point[key] = np.array(data.draw(st.lists(st.sampled_from([-1.0, 0.0, 1.0]), min_size=point[key].size,
+                                                     max_size=point[key].size), label=key))
         else:
             size = np.asarray(point[key]).size
             lo, hi = RANGE[key]
@@ -298,7 +306,8 @@ def _closed_loop_points():
     pts = []
     bounds = dict(theta_p_hat=(PC["theta_p_min"], PC["theta_p_max"]), mu_hat=(PC["mu_min"], PC["mu_max"]),
                   K_a_hat=(PC["K_a_hat_min"], PC["K_a_hat_max"]))
-    for name in ("closed_loop_ct", "closed_loop_ct_signals"):
+    for name in ("closed_loop_ct", "closed_loop_ct_signals", "closed_loop_ct_locked",
+                 "closed_loop_ct_signals_locked"):
         base = nominal(name)
         for v in (V_S, -V_S):
             pts.append((f"v={v}", name, _set(base, x=_ct_x(v=v))))
@@ -317,7 +326,7 @@ def _baseline_points():
     """Baseline: v = tau_pd = +-v_s exactly (e_p = e_p' = 0, y_d' = y_d'' = 0,
     theta_3 = 1 so tau_pd = y), theta_p_hat on its bounds."""
     pts = []
-    for name in ("baseline_ct", "baseline_ct_signals"):
+    for name in ("baseline_ct", "baseline_ct_signals", "baseline_ct_locked"):
         base = nominal(name)
         for y in (V_S, -V_S):
             th = [CFG["initial"]["theta_p_hat"][0], CFG["initial"]["theta_p_hat"][1], 1.0]

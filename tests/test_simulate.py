@@ -236,54 +236,77 @@ def _require_sundials():
     pytest.skip(msg)
 
 
-def test_native_engine_is_used_where_sundials_is_installed(paper_20s):
-    """CI installs libsundials-dev: the compiled core must be what ran, not the fallback.
-    And its in-core arming works: every crossing and every exit disarms the crossing test,
-    and in the paper scenario each is re-armed (sigma*s rises above the band) before the next
-    event (19 = 12 + 7; an arm indicator with the wrong root direction re-arms too rarely)."""
-    _require_sundials()
-    assert all(r.stats["engine"] == "sundials-cvode" for r in paper_20s)
+def test_native_engine_is_used(paper_20s):
+    """The compiled BDF core (gcc only) must be what ran, not the fallback, with no interval
+    handed to the CasADi path. And its in-core arming works: every crossing and every exit
+    disarms the crossing test, and in the paper scenario each is re-armed (sigma*s rises
+    above the band) before the next event (19 = 12 + 7; an arm indicator with the wrong
+    root direction re-arms too rarely)."""
+    assert all(r.stats["engine"] == "native-bdf" for r in paper_20s)
+    assert all("native_failures" not in r.stats and r.stats["fallback_intervals"] == 0 for r in paper_20s)
     st = paper_20s[0].stats
     assert st["jump_crossings"] > 0 and st["sliding_exits"] > 0
     assert st["arm_events"] == st["jump_crossings"] + st["sliding_exits"]
 
 
-def test_engines_agree(cfg, model):
-    """The compiled core and CasADi's CVODES integrate the same generated fields: over
-    [0, 3] s (the initial transient, projection events and a crossing of v'_nn = 0) they
-    agree to the convergence criterion, 1e-6, with the same events."""
-    _require_sundials()
-    a = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="native")
+def test_states_held_on_a_bound_do_not_stall_the_core(cfg, model):
+    """Regression: with the projection evaluated live, a state held on its bound drifted a
+    few ulp into the box by rounding, where its rate is the full outward one; the implicit
+    step across the bound then has no solution and the step size collapsed (baseline, rtol
+    1e-9, t = 5.47 s: 'step too small', the interval redone by the CasADi path). With the
+    bound as a mode (clamps, _CtSolver._native_core) the core runs through."""
+    r = sim.simulate(cfg, model=model, progress=None, compensated=False, duration=6.0, rtol=1e-9, atol=1e-11)
+    assert r.stats["engine"] == "native-bdf" and "native_failures" not in r.stats
+    assert r.stats["projection_events"] >= 3
+    Z = r.x[:, [r.labels.index(k) for k in r.bounds]]
+    lo, hi = (np.array([r.bounds[k][i] for k in r.bounds]) for i in (0, 1))
+    assert np.all((Z >= lo) & (Z <= hi))
+    assert np.any(Z == lo) and np.any(Z == hi)     # held exactly on a bound for a while
+
+
+@pytest.mark.parametrize("engine", ["native", "cvode"])
+def test_engines_agree(cfg, model, engine):
+    """The compiled cores (the driver's BDF, SUNDIALS' CVODE) and CasADi's CVODES
+    integrate fields generated from the same model: over [0, 3] s (the initial transient,
+    projection events and a crossing of v'_nn = 0) they agree to the convergence
+    criterion, 1e-6, with the same crossings."""
+    if engine == "cvode":
+        _require_sundials()
+    a = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine=engine)
     b = sim.simulate(cfg, model=model, progress=None, duration=3.0, engine="casadi")
-    assert (a.stats["engine"], b.stats["engine"]) == ("sundials-cvode", "casadi-cvodes")
+    assert (a.stats["engine"], b.stats["engine"]) == (sim.NATIVE_ENGINES["bdf" if engine == "native" else "cvode"],
+                                                      "casadi-cvodes")
     assert a.stats["jump_crossings"] == b.stats["jump_crossings"] >= 1
     assert np.max(np.abs(a.col("y") - b.col("y"))) < 1e-6
     for k in ("v_dot_nn", "e_2", "tau_pd"):
         assert np.allclose(a.signals[k], b.signals[k], rtol=0, atol=1e-3 * max(1.0, np.max(np.abs(b.signals[k]))))
 
 
-def test_missing_sundials_falls_back_with_a_note(cfg, model, monkeypatch, capsys):
+def test_unavailable_core_falls_back_with_a_note(cfg, model, monkeypatch, capsys):
     from piezoctl.codegen import native_ct
 
     def unavailable(*a, **k):
-        raise native_ct.NativeUnavailable("test: no SUNDIALS")
+        raise native_ct.NativeUnavailable("test: no compiler")
 
     monkeypatch.setattr(native_ct, "build", unavailable)
     # a tolerance no other test uses, so the solver is built here, not taken from the cache
     r = sim.simulate(cfg, model=model, progress=None, duration=0.05, rtol=3e-11, atol=3e-13)
     assert r.stats["engine"] == "casadi-cvodes" and not r.solver_failed
-    assert "native CVODE core unavailable (test: no SUNDIALS)" in capsys.readouterr().err
-    with pytest.raises(native_ct.NativeUnavailable):
-        sim.simulate(cfg, model=model, progress=None, duration=0.05, rtol=4e-11, atol=4e-13, engine="native")
+    assert "native bdf core unavailable (test: no compiler)" in capsys.readouterr().err
+    for engine in ("native", "cvode"):
+        with pytest.raises(native_ct.NativeUnavailable):
+            sim.simulate(cfg, model=model, progress=None, duration=0.05, rtol=4e-11, atol=4e-13, engine=engine)
 
 
-def test_native_failure_is_redone_by_the_casadi_path(cfg, model):
-    """A CVODE failure in the compiled core (here: a 20-step budget, far below the first
+@pytest.mark.parametrize("engine", ["native", "cvode"])
+def test_native_failure_is_redone_by_the_casadi_path(cfg, model, engine):
+    """A failure in a compiled core (here: a 20-step budget, far below the first
     transient's need) redoes that output interval by the CasADi path, and then by the
     projected LIE fallback; the rows stay finite and in the box, and it is counted."""
-    _require_sundials()
+    if engine == "cvode":
+        _require_sundials()
     r, a = sim.ct_tolerances(cfg, True)
-    S = sim._CtSolver(model, True, r, a, 5, max_steps=20)
+    S = sim._CtSolver(model, True, r, a, 5, max_steps=20, engine=engine)
     assert S.native is not None
     X, fl = S.advance(S.x0, 0.0, 5)
     assert X.shape == (5, S.x0.size) and np.all(np.isfinite(X))
@@ -297,8 +320,8 @@ def test_core_lu_is_backward_stable(cfg, model):
     CVODE hands it, I - gamma*J at states of the run (gamma from 1e-9 to 1e-3, so the pivots
     change), and on random ones: Wilkinson's bound |Pb - PA x| <= gamma_3n |L||U| |x| (gamma_k =
     k u / (1 - k u), computed factors) holds row by row, plus gamma_(n+1) (|PA||x| + |Pb|) for
-    evaluating the residual itself in floating point; and |l_ij| <= 1 (partial pivoting)."""
-    _require_sundials()
+    evaluating the residual itself in floating point; and |l_ij| <= 1 (partial pivoting)
+    except below a unit-row pivot, whose unknown solves exactly (ct_dense_lu.h)."""
     r, a = sim.ct_tolerances(cfg, True)
     S = sim._CtSolver(model, True, r, a, 5)
     n = S.x0.size
@@ -312,6 +335,10 @@ def test_core_lu_is_backward_stable(cfg, model):
     mats += [rng.standard_normal((n, n)) for _ in range(3)]
     Z = rng.standard_normal((n, n)); Z[:, 5] = 0.0; Z[5, 5] = 1.0   # a zero row/column pattern
     mats.append(Z)
+    # a unit row e_7 (a state held on a bound) whose column has entries > 1 below it:
+    # partial pivoting would swap it, the rule keeps it
+    U7 = rng.standard_normal((n, n)); U7[7] = 0.0; U7[7, 7] = 1.0; U7[8:, 7] = 5.0
+    mats.append(U7)
     g_res = (n + 1) * u / (1 - (n + 1) * u)
     for A in mats:
         b = rng.standard_normal(n)
@@ -325,14 +352,19 @@ def test_core_lu_is_backward_stable(cfg, model):
             Pb[[k, p]] = Pb[[p, k]]
         bound += g_res * (np.abs(PA) @ np.abs(x) + np.abs(Pb))
         assert np.all(np.abs(Pb - PA @ x) <= bound), np.max(np.abs(Pb - PA @ x) / bound)
-        assert np.all(np.abs(np.tril(LU, -1)) <= 1.0)          # partial pivoting: |l_ij| <= 1
+        unit = [k for k in range(n) if piv[k] == k and np.array_equal(PA[k], np.eye(n)[k])]
+        Lk = np.tril(LU, -1)
+        Lk[:, unit] = 0.0
+        assert np.all(np.abs(Lk) <= 1.0)          # partial pivoting: |l_ij| <= 1
+        for k in unit:                            # a unit row's unknown: exactly b_k
+            assert x[k] == Pb[k]
+    assert S.native.lu_solve(U7, np.arange(n, dtype=float))[0][7] == 7.0
 
 
 def test_solvers_of_one_model_run_interleaved(cfg, model):
-    """Two solvers built from the same cached core each own a CVODE instance: advancing them
+    """Two solvers built from the same cached core each own an integrator instance: advancing them
     alternately, from different initial states, gives exactly what each gives alone (a shared
     integrator would continue one run from the other's state)."""
-    _require_sundials()
     r, a = sim.ct_tolerances(cfg, True)
     x0 = sim._CtSolver(model, True, r, a, 25).x0
     starts = [x0, x0 + np.r_[1e-3, np.zeros(x0.size - 1)]]

@@ -27,6 +27,7 @@
 
 #include "ct_fields.h"
 #include "ct_config.h"
+#include "ct_dense_lu.h"
 
 #define NMODE 2
 #define NROOT (PZ_NBOX2 + 2 + PZ_NRS)
@@ -98,14 +99,11 @@ static int roots(double t, N_Vector y, double *gout, void *ud)
     return 0;
 }
 
-/* ---- the linear solver: dense LU with partial pivoting, in place, skipping zeros.
- * The right-looking update skips every column whose pivot-row entry is zero, and the
- * substitutions every zero of the right-hand side: the factors of a dense LU with
- * partial pivoting (exact zeros contribute nothing), with less work where I - gamma*J
- * has zero rows (projected states at a bound) and inactive network units. SUNDIALS'
- * own dense solver and KLU measured slower here (docs/performance.md). */
+/* ---- the linear solver: the dense LU of ct_dense_lu.h behind SUNDIALS' custom
+ * linear-solver interface. SUNDIALS' own dense solver and KLU measured slower here
+ * (docs/performance.md). */
 typedef struct {
-    sunindextype piv[PZ_NX];
+    int piv[PZ_NX];
 } lu_content;
 
 static SUNLinearSolver_Type lu_type(SUNLinearSolver S)
@@ -120,70 +118,10 @@ static SUNLinearSolver_ID lu_id(SUNLinearSolver S)
     return SUNLINEARSOLVER_CUSTOM;
 }
 
-/* In place: a (column-major) = P^T L U, piv the row swaps; SUNLS_LUFACT_FAIL on a zero pivot. */
-static int lu_factor(double *a, sunindextype *piv)
-{
-    int i, j, k, p;
-    for (k = 0; k < PZ_NX; k++) {
-        double *ak = a + (size_t)k * PZ_NX, amax = 0.0;
-        p = k;
-        for (i = k; i < PZ_NX; i++)
-            if (fabs(ak[i]) > amax) {
-                amax = fabs(ak[i]);
-                p = i;
-            }
-        piv[k] = p;
-        if (amax == 0.0)
-            return SUNLS_LUFACT_FAIL; /* recoverable: CVODE retries with a smaller step */
-        if (p != k)
-            for (j = 0; j < PZ_NX; j++) {
-                double tmp = a[(size_t)j * PZ_NX + k];
-                a[(size_t)j * PZ_NX + k] = a[(size_t)j * PZ_NX + p];
-                a[(size_t)j * PZ_NX + p] = tmp;
-            }
-        {
-            double r = 1.0 / ak[k];
-            for (i = k + 1; i < PZ_NX; i++)
-                ak[i] *= r;
-        }
-        for (j = k + 1; j < PZ_NX; j++) {
-            double *aj = a + (size_t)j * PZ_NX, akj = aj[k];
-            if (akj == 0.0)
-                continue;
-            for (i = k + 1; i < PZ_NX; i++)
-                aj[i] -= ak[i] * akj;
-        }
-    }
-    return SUNLS_SUCCESS;
-}
-
-/* x <- (P^T L U)^-1 x with the factors of lu_factor. */
-static void lu_subst(const double *a, const sunindextype *piv, double *x)
-{
-    int i, k;
-    for (k = 0; k < PZ_NX; k++) /* P b: the rows were swapped whole, L's part included */
-        if (piv[k] != k) {
-            double tmp = x[k];
-            x[k] = x[piv[k]];
-            x[piv[k]] = tmp;
-        }
-    for (k = 0; k < PZ_NX; k++) { /* L y = P b, L unit lower */
-        double xk = x[k];
-        if (xk != 0.0)
-            for (i = k + 1; i < PZ_NX; i++)
-                x[i] -= a[(size_t)k * PZ_NX + i] * xk;
-    }
-    for (k = PZ_NX - 1; k >= 0; k--) { /* U x = y, column-oriented */
-        double xk = x[k] /= a[(size_t)k * PZ_NX + k];
-        if (xk != 0.0)
-            for (i = 0; i < k; i++)
-                x[i] -= a[(size_t)k * PZ_NX + i] * xk;
-    }
-}
-
 static int lu_setup(SUNLinearSolver S, SUNMatrix M)
 {
-    return lu_factor(SM_DATA_D(M), ((lu_content *)S->content)->piv);
+    /* a zero pivot is recoverable: CVODE retries with a smaller step */
+    return lu_factor(SM_DATA_D(M), ((lu_content *)S->content)->piv) ? SUNLS_LUFACT_FAIL : SUNLS_SUCCESS;
 }
 
 static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, double tol)
@@ -194,18 +132,6 @@ static int lu_solve(SUNLinearSolver S, SUNMatrix M, N_Vector xv, N_Vector bv, do
         memcpy(x, N_VGetArrayPointer(bv), sizeof(double) * PZ_NX);
     lu_subst(SM_DATA_D(M), ((lu_content *)S->content)->piv, x);
     return SUNLS_SUCCESS;
-}
-
-/* For tests: the factors (a, in place) and x = A^-1 b of the solver above; 0 on success. */
-int pz_ct_lu_solve(double *a, double *x, long *piv)
-{
-    sunindextype p[PZ_NX];
-    int k, r = lu_factor(a, p);
-    for (k = 0; k < PZ_NX; k++)
-        piv[k] = (long)p[k];
-    if (r == SUNLS_SUCCESS)
-        lu_subst(a, p, x);
-    return r;
 }
 
 static int lu_free(SUNLinearSolver S)
@@ -281,12 +207,12 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
     casadi_int sz[4];
     int i;
     pz_ct *h;
-    if (npar != PZ_NP - 3)
+    if (npar != PZ_NP - 3 - PZ_NCLAMP)
         return NULL;
     h = (pz_ct *)calloc(1, sizeof(pz_ct));
     if (!h)
         return NULL;
-    memcpy(h->p + 3, par, sizeof(double) * (size_t)npar);
+    memcpy(h->p + 3 + PZ_NCLAMP, par, sizeof(double) * (size_t)npar);
     work_max(sz);
     h->arg = (const casadi_real **)calloc((size_t)(sz[0] > 3 ? sz[0] : 3), sizeof(casadi_real *));
     h->res = (casadi_real **)calloc((size_t)(sz[1] > 1 ? sz[1] : 1), sizeof(casadi_real *));
@@ -392,17 +318,19 @@ static int arm_only(const pz_ct *h, const int *which)
  * event is handled here, without a restart; *armed_out is the flag at return. */
 int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, const double *x0,
               double t_first, double dt, int nout, double t_stop, double ylim, double *X, double *t_ev,
-              double *x_ev, int *which, int *status, int *armed_out, long *stats)
+              double *x_ev, int *which, int *status, int *armed_out, long *stats, const double *clamp)
 {
     pz_ct *h = (pz_ct *)vh;
     long base[7] = {0, 0, 0, 0, 0, 0, 0};
     int k = 0, i;
     double t = t0;
     *status = 0;
-    if (!cont || mode != h->mode || sigma != h->p[0] || armed != h->armed || !(h->t_last == t0)) {
+    if (!cont || mode != h->mode || sigma != h->p[0] || armed != h->armed || !(h->t_last == t0)
+        || memcmp(clamp, h->p + 3, sizeof(double) * PZ_NCLAMP)) {
         h->mode = mode;
         h->armed = armed;
         h->p[0] = sigma;
+        memcpy(h->p + 3, clamp, sizeof(double) * PZ_NCLAMP);
         memcpy(N_VGetArrayPointer(h->y), x0, sizeof(double) * PZ_NX);
         if (CVodeReInit(h->cv, t0, h->y)) {
             *status = -100;
