@@ -36,6 +36,8 @@ CORES = {
 OPT, DRIVER_OPT = "-O1", "-O2"
 #: the dense LU both drivers include
 LU_HEADER = Path(__file__).with_name("templates") / "ct_dense_lu.h"
+#: what both drivers share (modes, root vector, in-core events, signals)
+CORE_HEADER = Path(__file__).with_name("templates") / "ct_core.h"
 NAMES = ("ct_f0", "ct_J0", "ct_g0", "ct_f1", "ct_J1", "ct_g1", "ct_sig")
 #: pz_ct_run status codes
 DONE, EVENT, BAD_OUTPUT = 0, 1, 2
@@ -82,7 +84,7 @@ def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int, core: str = "bdf"
     with tempfile.TemporaryDirectory(prefix="piezoctl-ct-") as d:
         work = Path(d)
         funs = functions(t, x, p, modes, signals)
-        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel()), nrs, nclamp) + [DRIVER, LU_HEADER]
+        srcs = _emit(funs, work, x.numel(), nbox2, int(modes[0][1].numel()), nrs, nclamp) + [DRIVER, LU_HEADER, CORE_HEADER]
         base = [host.CC, "-std=c99", "-fPIC", f"-I{work}", f"-I{LU_HEADER.parent}", *([f"-I{inc}"] if inc else [])]
         key = [c for c in base if not c.startswith("-I")] + ([f"-I{inc}"] if inc else []) + [core, OPT, DRIVER_OPT, *LIBS]   # not the temp dir
         h = hashlib.sha256(" ".join(key).encode())
@@ -136,19 +138,20 @@ class NativeCt:
             raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
         self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)
         self._which, self._status = np.zeros(nbox2 + 2 + nrs, np.int32), np.zeros(2, np.int32)
-        self.stats = np.zeros(9, np.int64)   # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its, arms
+        # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its, arms, releases
+        self.stats = np.zeros(10, np.int64)
 
     def run(self, mode, sigma, armed, cont, t0, x0, t_first, dt, nout, t_stop, ylim, clamp):
-        """(X[k x nx], status, t_ev, x_ev, which, armed) of one pz_ct_run call (clamp: the
-        box mode of each projected state, -1 / 0 / +1)."""
+        """(X[k x nx], status, t_ev, x_ev, which, armed, clamp) of one pz_ct_run call (clamp:
+        the box mode of each projected state, -1 / 0 / +1, at the start and at return)."""
         X = np.empty((nout, self.nx))
+        clamp = np.array(clamp, dtype=float)
         k = self.lib.pz_ct_run(self.h, int(mode), float(sigma), int(armed), int(cont), float(t0),
                                np.ascontiguousarray(x0, dtype=float), float(t_first), float(dt), int(nout),
                                float(t_stop), float(ylim), X, self._t_ev, self._x_ev, self._which,
-                               self._status[:1], self._status[1:], self.stats,
-                               np.ascontiguousarray(clamp, dtype=float))
+                               self._status[:1], self._status[1:], self.stats, clamp)
         return (X[:k], int(self._status[0]), float(self._t_ev[0]), self._x_ev.copy(), self._which.copy(),
-                bool(self._status[1]))
+                bool(self._status[1]), clamp)
 
     def lu_solve(self, A, b):
         """(x, L\\U factors, row swaps) of the core's own LU on A x = b (for tests)."""

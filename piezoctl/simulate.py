@@ -554,7 +554,7 @@ class _CtSolver:
         d = st - self._native_seen
         self._native_seen = st.copy()
         for k, v in zip(("nsteps", "nfevals", "njacevals", "netfails", "nncfails", "cvodes_calls",
-                         "nlinsetups", "nniters", "arm_events"), d):
+                         "nlinsetups", "nniters", "arm_events", "releases"), d):
             self.stats[k] = self.stats.get(k, 0) + int(v)
 
     def _events_at(self, x, t):
@@ -586,7 +586,7 @@ class _CtSolver:
             except RuntimeError:
                 X, status = np.zeros((0, x.size)), -1000
             else:
-                X, status, t_ev, x_ev, which, self.armed = self.native.run(
+                X, status, t_ev, x_ev, which, self.armed, self.clamp = self.native.run(
                     1 if self.sliding else 0, self.sigma, self.armed, cont, t, x,
                     tk + j * OUTPUT_DT, OUTPUT_DT, n - j + 1, self.t_end, self.ylim, self.clamp)
                 self._native_stats()

@@ -9,49 +9,35 @@
  * problem is too small for SUNDIALS' N_Vector indirection (docs/performance.md). Host
  * only, not firmware: it allocates once per instance, never inside a step.
  *
- * Modes, parameters and the root vector are as in ct_cvode_driver.c: p = [sigma, rtol,
- * atol, model parameters]; roots = PZ_NBOX2 box indicators (an event when one turns
- * negative), two mode indicators (free, armed: [sigma*s, 1]; free, disarmed:
- * [sigma*s + band, band - sigma*s], the second the arm event; sliding: [a_-, -a_+]; an
- * event when one turns negative), then PZ_NRS restart indicators (a sign change either
- * way). An indicator that is exactly zero where a run starts (a state on its bound) is
- * inactive until it leaves zero, as in CVODE.
+ * Modes, parameters and the root vector: ct_core.h. An indicator that is exactly zero
+ * where a run starts (a state on its bound) is inactive until it leaves zero, as in
+ * CVODE.
  */
 #include <float.h>
 #include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
-#include "ct_config.h"
-#include "ct_fields.h"
+#include "ct_core.h"
 #include "ct_dense_lu.h"
 
 #define N PZ_NX
-#define NMODE 2
-#define NROOT (PZ_NBOX2 + 2 + PZ_NRS)
 #define MAXORD 5
 #define MIN_FACTOR 0.2
 #define MAX_FACTOR 10.0
-
-typedef int (*gen_fn)(const casadi_real **, casadi_real **, casadi_int *, casadi_real *, int);
-typedef int (*gen_fn_work)(casadi_int *, casadi_int *, casadi_int *, casadi_int *);
-
-static const gen_fn F[NMODE] = {ct_f0, ct_f1};
-static const gen_fn J[NMODE] = {ct_J0, ct_J1};
-static const gen_fn G[NMODE] = {ct_g0, ct_g1};
 
 /* NDF coefficients (SciPy's BDF): kappa, gamma_k = sum_{i<=k} 1/i, alpha_k = (1 - kappa_k)
  * gamma_k, error constant kappa_k gamma_k + 1/(k + 1) */
 static const double KAPPA[MAXORD + 1] = {0.0, -0.1850, -1.0 / 9.0, -0.0823, -0.0415, 0.0};
 
 typedef struct {
-    int mode, armed, jump, maxord, maxiter;
+    ct_model m; /* first: the generated functions, mode and p (ct_core.h) */
+    int maxord, maxiter;
     long mxstep;
-    double p[PZ_NP]; /* sigma, rtol, atol, the model's parameters */
     double rtol, atol, newton_tol, crate;
     double gam[MAXORD + 1], alpha[MAXORD + 1], econst[MAXORD + 2];
     /* the integrator: t, step h > 0, order, the differences D of the interpolating
-     * polynomial (D[0] = y(t)), the Jacobian and the factors of I - c_lu*J */
+     * polynomial (D[0] = y(t)), the Jacobian and the factors of I - c*J */
     double t, h;
     int order, n_equal, have_lu, current_jac;
     double D[MAXORD + 3][N];
@@ -60,32 +46,18 @@ typedef struct {
     /* event location: indicators at t_lo, active flags */
     double t_lo, g_lo[NROOT], g_hi[NROOT], g_mid[NROOT];
     int active[NROOT], dir[NROOT];
-    double gbuf[PZ_NG];
     /* scratch */
     double f[N], y[N], ypred[N], psi[N], d[N], dy[N], sc[N], tmp[N];
-    const casadi_real **arg;
-    casadi_real **res;
-    casadi_int *iw;
-    casadi_real *w;
     double t_last;
-    long stats[9]; /* steps, rhs evals, jac evals, error-test fails, Newton conv fails, restarts,
-                      LU factorizations, Newton iterations, arm events (no restart) */
+    long stats[10]; /* steps, rhs evals, jac evals, error-test fails, Newton conv fails, restarts,
+                       LU factorizations, Newton iterations, arm events, releases (no restart) */
 } pz_ct;
-
-static int eval(gen_fn fn, pz_ct *h, double t, const double *x, double *out)
-{
-    h->arg[0] = &t;
-    h->arg[1] = x;
-    h->arg[2] = h->p;
-    h->res[0] = out;
-    return fn(h->arg, h->res, h->iw, h->w, 0);
-}
 
 static int rhs(pz_ct *h, double t, const double *x, double *f)
 {
     int i;
     h->stats[1] += 1;
-    if (eval(F[h->mode], h, t, x, f))
+    if (ct_eval(F[h->m.mode], &h->m, t, x, f))
         return -1;
     for (i = 0; i < N; i++)
         if (!isfinite(f[i]))
@@ -93,24 +65,9 @@ static int rhs(pz_ct *h, double t, const double *x, double *f)
     return 0;
 }
 
-/* The root vector of the mode (see the header comment) at (t, x). */
 static int roots(pz_ct *h, double t, const double *x, double *gout)
 {
-    const double *g = h->gbuf;
-    if (eval(G[h->mode], h, t, x, h->gbuf))
-        return -1;
-    memcpy(gout, g, sizeof(double) * PZ_NBOX2);
-    memcpy(gout + PZ_NBOX2 + 2, g + PZ_NBOX2 + (h->mode == 1 ? 2 : 3), sizeof(double) * PZ_NRS);
-    if (!h->jump) {
-        gout[PZ_NBOX2] = gout[PZ_NBOX2 + 1] = 1.0;
-    } else if (h->mode == 1 || !h->armed) {
-        gout[PZ_NBOX2] = g[PZ_NBOX2 + (h->mode == 1 ? 0 : 1)];
-        gout[PZ_NBOX2 + 1] = g[PZ_NBOX2 + (h->mode == 1 ? 1 : 2)];
-    } else {
-        gout[PZ_NBOX2] = g[PZ_NBOX2];
-        gout[PZ_NBOX2 + 1] = 1.0;
-    }
-    return 0;
+    return ct_roots(&h->m, t, x, gout);
 }
 
 /* ---- BDF (NDF) pieces */
@@ -192,7 +149,7 @@ static int factor_lu(pz_ct *h, double c)
 static int jacobian(pz_ct *h, double t, const double *y)
 {
     h->stats[2] += 1;
-    if (eval(J[h->mode], h, t, y, h->Jm))
+    if (ct_eval(J[h->m.mode], &h->m, t, y, h->Jm))
         return -1;
     h->current_jac = 1;
     h->have_lu = 0;
@@ -488,6 +445,30 @@ static int locate(pz_ct *h, double thi, double *t_root, int *which)
     return 1;
 }
 
+/* Move the integrator back to tr in its last step, order and step size kept: D becomes
+ * the backward differences, at tr, of the same interpolating polynomial. The field may
+ * change from tr on, continuously (a release), without a restart at order 1. */
+static void rewind_to(pz_ct *h, double tr)
+{
+    double Y[MAXORD + 1][N];
+    int q = h->order, i, j, k;
+    for (j = 0; j <= q; j++)
+        interp(h, tr - h->h * (double)j, Y[j]);
+    for (j = 0; j <= q; j++) { /* nabla^j Y_0 = sum_i (-1)^i C(j, i) Y_i */
+        double c = 1.0;
+        for (k = 0; k < N; k++)
+            h->D[j][k] = 0.0;
+        for (i = 0; i <= j; i++) {
+            for (k = 0; k < N; k++)
+                h->D[j][k] += c * Y[i][k];
+            c *= -(double)(j - i) / (double)(i + 1);
+        }
+    }
+    memset(h->D[q + 1], 0, sizeof(h->D[0]) * 2);
+    h->t = tr;
+    h->n_equal = 0;
+}
+
 /* Indicators at (t, x) as the new lower end of the event search; zeros inactive. */
 static int roots_from(pz_ct *h, double t, const double *x)
 {
@@ -512,43 +493,7 @@ static void roots_to(pz_ct *h, double thi)
     memcpy(h->g_lo, h->g_hi, sizeof(h->g_lo));
 }
 
-static void work_max(casadi_int sz[4])
-{
-    gen_fn_work wk[3 * NMODE + 1] = {ct_f0_work, ct_f1_work, ct_J0_work, ct_J1_work, ct_g0_work, ct_g1_work,
-                                     ct_sig_work};
-    int i, k;
-    for (k = 0; k < 4; k++)
-        sz[k] = 0;
-    for (i = 0; i < 3 * NMODE + 1; i++) {
-        casadi_int s[4];
-        wk[i](&s[0], &s[1], &s[2], &s[3]);
-        for (k = 0; k < 4; k++)
-            if (s[k] > sz[k])
-                sz[k] = s[k];
-    }
-}
-
 void pz_ct_free(void *vh);
-
-/* sizes of ct_sig's outputs, for the caller */
-const int pz_nsig = PZ_NSIG, pz_nref = PZ_NREF;
-
-/* ct_sig(t, x) -> (signals, reference) at n outputs (rows of X), into S and R. */
-int pz_ct_signals(void *vh, int n, const double *T, const double *X, double *S, double *R)
-{
-    pz_ct *h = (pz_ct *)vh;
-    int i;
-    for (i = 0; i < n; i++) {
-        h->arg[0] = T + i;
-        h->arg[1] = X + (size_t)i * N;
-        h->arg[2] = h->p;
-        h->res[0] = S + (size_t)i * PZ_NSIG;
-        h->res[1] = R + (size_t)i * PZ_NREF;
-        if (ct_sig(h->arg, h->res, h->iw, h->w, 0))
-            return 1;
-    }
-    return 0;
-}
 
 /* The interface of ct_cvode_driver.c: nlscoef is the Newton test's tolerance (in the
  * error-test norm, at least 10 eps/rtol), maxcor the Newton iteration limit; dgmax and
@@ -557,29 +502,21 @@ int pz_ct_signals(void *vh, int n, const double *T, const double *X, double *S, 
 void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef, int maxord, double dgmax,
                 long msbp, int maxcor, const double *par, int npar)
 {
-    casadi_int sz[4];
     int i;
     pz_ct *h;
     (void)dgmax;
     (void)msbp;
-    if (npar != PZ_NP - 3 - PZ_NCLAMP || maxord < 1 || maxord > MAXORD || maxcor < 2 || !(rtol > 0.0) || !(atol > 0.0))
+    if (maxord < 1 || maxord > MAXORD || maxcor < 2 || !(rtol > 0.0) || !(atol > 0.0))
         return NULL;
     h = (pz_ct *)calloc(1, sizeof(pz_ct));
     if (!h)
         return NULL;
-    memcpy(h->p + 3 + PZ_NCLAMP, par, sizeof(double) * (size_t)npar);
-    work_max(sz);
-    h->arg = (const casadi_real **)calloc((size_t)(sz[0] > 3 ? sz[0] : 3), sizeof(casadi_real *));
-    h->res = (casadi_real **)calloc((size_t)(sz[1] > 2 ? sz[1] : 2), sizeof(casadi_real *));
-    h->iw = (casadi_int *)calloc((size_t)sz[2] + 1, sizeof(casadi_int));
-    h->w = (casadi_real *)calloc((size_t)sz[3] + 1, sizeof(casadi_real));
-    if (!h->arg || !h->res || !h->iw || !h->w) {
+    if (ct_model_init(&h->m, jump, rtol, atol, par, npar)) {
         pz_ct_free(h);
         return NULL;
     }
-    h->jump = jump;
-    h->rtol = h->p[1] = rtol;
-    h->atol = h->p[2] = atol;
+    h->rtol = rtol;
+    h->atol = atol;
     h->mxstep = mxstep;
     h->maxord = maxord;
     h->maxiter = maxcor;
@@ -603,23 +540,8 @@ void pz_ct_free(void *vh)
     pz_ct *h = (pz_ct *)vh;
     if (!h)
         return;
-    free(h->arg);
-    free(h->res);
-    free(h->iw);
-    free(h->w);
+    ct_model_free(&h->m);
     free(h);
-}
-
-/* The only root is the arm indicator (free mode, disarmed: sigma*s rose above its band). */
-static int arm_only(const pz_ct *h, const int *which)
-{
-    int i;
-    if (!h->jump || h->mode != 0 || h->armed || !which[PZ_NBOX2 + 1])
-        return 0;
-    for (i = 0; i < NROOT; i++)
-        if (which[i] && i != PZ_NBOX2 + 1)
-            return 0;
-    return 1;
 }
 
 /* Write output k at tout (interpolated); 1 if it is non-finite or |x[0]| > ylim. */
@@ -643,18 +565,13 @@ static int output(pz_ct *h, double tout, double *X, int k, double ylim)
  * is unchanged, so the step goes on and the search resumes at the root, now armed. */
 int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, const double *x0,
               double t_first, double dt, int nout, double t_stop, double ylim, double *X, double *t_ev,
-              double *x_ev, int *which, int *status, int *armed_out, long *stats, const double *clamp)
+              double *x_ev, int *which, int *status, int *armed_out, long *stats, double *clamp)
 {
     pz_ct *h = (pz_ct *)vh;
     int k = 0, i;
     long nst = 0;
     *status = 0;
-    if (!cont || mode != h->mode || sigma != h->p[0] || armed != h->armed || !(h->t_last == t0)
-        || memcmp(clamp, h->p + 3, sizeof(double) * PZ_NCLAMP)) {
-        h->mode = mode;
-        h->armed = armed;
-        h->p[0] = sigma;
-        memcpy(h->p + 3, clamp, sizeof(double) * PZ_NCLAMP);
+    if (ct_set_mode(&h->m, mode, sigma, armed, clamp) || !cont || !(h->t_last == t0)) {
         h->stats[5] += 1;
         if (start(h, t0, x0, t_stop) || roots_from(h, t0, x0)) {
             *status = -5;
@@ -678,9 +595,9 @@ int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, 
                         goto out;
                     }
                 interp(h, t_root, x_ev);
-                if (arm_only(h, which)) {
-                    h->armed = 1;
-                    h->stats[8] += 1;
+                if ((r = ct_inner_event(&h->m, which, 1, &h->stats[8], &h->stats[9]))) {
+                    if (r == 2) /* a release: the field changes from the root on */
+                        rewind_to(h, t_root);
                     if (roots_from(h, t_root, x_ev)) {
                         *status = -5;
                         break;
@@ -719,8 +636,9 @@ int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, 
     if (k == nout && *status == 0)
         h->t_last = t_first + dt * (double)(k - 1);
 out:
-    *armed_out = h->armed;
-    for (i = 0; i < 9; i++)
+    *armed_out = h->m.armed;
+    memcpy(clamp, h->m.p + P_CLAMP, sizeof(double) * PZ_NCLAMP);
+    for (i = 0; i < 10; i++)
         stats[i] = h->stats[i];
     return k;
 }
