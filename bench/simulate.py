@@ -2,9 +2,10 @@
 
     python bench/simulate.py [--duration S] [--comp-duration S] [--no-comp]
 
-Two loops, each run by piezoctl.simulate.simulate (its compiled SUNDIALS CVODE core
-where libsundials-dev is installed, else CasADi's CVODES; the engine is printed) and
-by SciPy solve_ivp:
+Two loops, each run by piezoctl.simulate.simulate (its compiled BDF core by default;
+the engine is printed), by the same simulator on its second compiled core (SUNDIALS
+CVODE on the same generated fields, where libsundials-dev is installed; for
+information), and by SciPy solve_ivp:
 
 * the "without compensator" loop (symbolic/closed_loop.py baseline_rhs): plant (18) +
   Duhem (1) + theta_p_hat adaptation (45), v = tau_pd (44); the paper scenario, 0-20 s.
@@ -58,9 +59,9 @@ def _ladder_rtols(hi, lo):
     return tuple(float(f"{10 ** (k / 2):.3g}") for k in range(k0, k1 - 1, -1))
 
 
-PIEZO_RTOLS = _ladder_rtols(1e-8, 1e-12)
+PIEZO_RTOLS = _ladder_rtols(1e-6, 1e-12)
 SCIPY_RTOLS = _ladder_rtols(1e-6, 1e-10)
-COMP_PIEZO_RTOLS = _ladder_rtols(1e-8, 1e-12)
+COMP_PIEZO_RTOLS = _ladder_rtols(1e-6, 1e-12)
 
 
 # ----------------------------------------------------------------------------- SciPy baseline
@@ -341,12 +342,13 @@ def run_scipy_comp(P, duration, rtol, atol, method="BDF"):
 
 
 # ----------------------------------------------------------------------------- piezoctl side
-def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False):
+def run_piezoctl(cfg, M, duration, rtol, atol, compensated=False, engine="auto"):
     """(t, y, wall, solver stats): the timed call is piezoctl.simulate.simulate (model built once;
     its compiled core is built on the first call and kept with the model)."""
     from piezoctl.simulate import simulate
     w = time.perf_counter()
-    r = simulate(cfg, compensated=compensated, duration=duration, progress=None, rtol=rtol, atol=atol, model=M)
+    r = simulate(cfg, compensated=compensated, duration=duration, progress=None, rtol=rtol, atol=atol, model=M,
+                 engine=engine)
     wall = time.perf_counter() - w
     if r.diverged or r.solver_failed:
         raise RuntimeError(f"piezoctl rtol={rtol:g}: diverged={r.diverged} {r.solver_message}")
@@ -384,12 +386,23 @@ def _ladder(name, rtols, run, t_ref, y_ref):
     return rows
 
 
-def _compare(name, pz, sp, unc, rerun_pz, rerun_sp, duration):
-    """Pick the matched-accuracy pair, re-time it (best of REPEAT), print the verdicts."""
+def _compare(name, pz, sp, unc, rerun_pz, rerun_sp, duration, cv=None, rerun_cv=None):
+    """Pick the matched-accuracy pair, re-time it (best of REPEAT), print the verdicts; cv:
+    the CVODE core's ladder (same target; not part of the verdict)."""
     target = max(REF_MARGIN * unc, SLACK * max(min(r["err"] for r in pz), min(r["err"] for r in sp)))
     p, s = _pick(pz, target), _pick(sp, target)
     p["wall"] = min([p["wall"]] + [rerun_pz(p["rtol"])[2] for _ in range(REPEAT - 1)])
     s["wall"] = min([s["wall"]] + [rerun_sp(s["rtol"])[2] for _ in range(REPEAT - 1)])
+    if cv:
+        ok = [r for r in cv if r["err"] <= target]
+        if ok:
+            c = min(ok, key=lambda r: r["wall"])
+            c["wall"] = min([c["wall"]] + [rerun_cv(c["rtol"])[2] for _ in range(REPEAT - 1)])
+            print(f"\n[{name}] CVODE core at the same target: rtol {c['rtol']:.3g} (err {c['err']:.2e}, best of "
+                  f"{REPEAT} {c['wall']:.3f} s): scipy/cvode {s['wall'] / c['wall']:.1f}x, cvode/bdf "
+                  f"{c['wall'] / p['wall']:.1f}x")
+        else:
+            print(f"\n[{name}] CVODE core: no run within {target:.1e}")
     print(f"\n[{name}] matched accuracy (max|y - y_ref| <= {target:.1e}): piezoctl rtol {p['rtol']:.3g} "
           f"(err {p['err']:.2e}, best of {REPEAT} {p['wall']:.3f} s) vs scipy BDF rtol {s['rtol']:.3g} "
           f"(err {s['err']:.2e}, best of {REPEAT} {s['wall']:.2f} s)")
@@ -413,6 +426,7 @@ def main(argv=None):
     P = default_params()
     print(f"host: {os.cpu_count()} cores, {os.uname().machine}, load average {os.getloadavg()[0]:.2f}")
     cold(cfg, M, a.duration)
+    have_cvode = _have_cvode(cfg, M)
 
     # ---- baseline loop
     print(f"\n== baseline loop, 0-{a.duration:g} s ==")
@@ -423,13 +437,15 @@ def main(argv=None):
     print(f"reference: scipy Radau rtol 1e-11 atol 1e-13 ({w_ref:.1f} s); vs piezoctl rtol 1e-13 "
           f"({w2:.2f} s): max|dy| = {unc:.2e}")
     pz = _ladder("piezoctl", PIEZO_RTOLS, lambda r: _pz(cfg, M, a.duration, r), t_ref, y_ref)
+    cv = _ladder("pz cvode", PIEZO_RTOLS, lambda r: _pz(cfg, M, a.duration, r, engine="cvode"), t_ref, y_ref) \
+        if have_cvode else None
     sp = _ladder("scipy BDF", SCIPY_RTOLS, lambda r: _sp(P, a.duration, r), t_ref, y_ref)
     _compare("baseline", pz, sp, unc, lambda r: _pz(cfg, M, a.duration, r), lambda r: _sp(P, a.duration, r),
-             a.duration)
+             a.duration, cv, lambda r: _pz(cfg, M, a.duration, r, engine="cvode"))
     r_d, a_d = ct_tolerances(cfg, False)
     t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d)
     print(f"[baseline] piezoctl at its default (rtol {r_d:.0e} atol {a_d:.0e}): max|y-y_ref| = "
-          f"{_err(t_d, y_d, t_ref, y_ref):.2e}, {w_d:.2f} s, {n_d['nsteps']} cvode steps")
+          f"{_err(t_d, y_d, t_ref, y_ref):.2e}, {w_d:.2f} s, {n_d['nsteps']} steps")
     if a.no_comp:
         return 0
 
@@ -444,12 +460,15 @@ def main(argv=None):
     print(f"reference: scipy Radau rtol 1e-10 atol 1e-12 ({w_ref:.1f} s); vs piezoctl rtol 1e-13 "
           f"({w2:.2f} s): max|dy| = {unc:.2e}")
     pz = _ladder("piezoctl", COMP_PIEZO_RTOLS, lambda r: _pz(cfg, M, T, r, True), t_ref, y_ref)
+    cv = _ladder("pz cvode", COMP_PIEZO_RTOLS, lambda r: _pz(cfg, M, T, r, True, "cvode"), t_ref, y_ref) \
+        if have_cvode else None
     sp = _ladder("scipy BDF", SCIPY_RTOLS, lambda r: _sp(Q, T, r, True), t_ref, y_ref)
-    _compare("compensated", pz, sp, unc, lambda r: _pz(cfg, M, T, r, True), lambda r: _sp(Q, T, r, True), T)
+    _compare("compensated", pz, sp, unc, lambda r: _pz(cfg, M, T, r, True), lambda r: _sp(Q, T, r, True), T,
+             cv, lambda r: _pz(cfg, M, T, r, True, "cvode"))
     r_d, a_d = ct_tolerances(cfg, True)
     t_d, y_d, w_d, n_d = run_piezoctl(cfg, M, a.duration, r_d, a_d, compensated=True)
     print(f"[compensated] piezoctl over the full 0-{a.duration:g} s at its default (rtol {r_d:.0e}): "
-          f"{w_d:.2f} s, {n_d['nsteps']} cvode steps")
+          f"{w_d:.2f} s, {n_d['nsteps']} steps")
     try:
         run_scipy_comp(Q, a.duration, 1e-9, 1e-11)
         print(f"[compensated] scipy BDF rtol 1e-9 over 0-{a.duration:g} s: completed")
@@ -481,9 +500,20 @@ def cold(cfg, M, duration):
                 os.environ["PIEZOCTL_BUILD_CACHE"] = old
 
 
-def _pz(cfg, M, duration, rtol, compensated=False):
-    t, y, w, st = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated)
-    return t, y, w, f"cvode steps {st['nsteps']}"
+def _have_cvode(cfg, M):
+    """Whether the CVODE core builds here (libsundials-dev); said once if not."""
+    from piezoctl.codegen.native_ct import NativeUnavailable
+    try:
+        run_piezoctl(cfg, M, 0.01, 1e-8, 1e-10, engine="cvode")
+        return True
+    except NativeUnavailable as e:
+        print(f"CVODE core unavailable ({e}): its ladders are skipped")
+        return False
+
+
+def _pz(cfg, M, duration, rtol, compensated=False, engine="auto"):
+    t, y, w, st = run_piezoctl(cfg, M, duration, rtol, rtol / 100, compensated, engine)
+    return t, y, w, f"{st['engine']} steps {st['nsteps']}"
 
 
 def _sp(P, duration, rtol, compensated=False):

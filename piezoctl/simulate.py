@@ -932,7 +932,7 @@ def _simulate_ct(M, duration, compensated, rtol, atol, progress, chunk, slide_h=
         if now - last > 1.0 or k >= n_total:
             last = now
             _progress(f"simulate[{'compensated' if compensated else 'baseline'}] t={k * OUTPUT_DT:.3f}/"
-                      f"{duration:g} s  cvodes steps={S.stats['nsteps']}  sliding entries="
+                      f"{duration:g} s  steps={S.stats['nsteps']}  sliding entries="
                       f"{S.stats['sliding_entries']}  wall={now - w0:.1f} s", progress)
     wall = time.perf_counter() - w0
     T, X, SL = np.concatenate(T), np.vstack(Xs), np.concatenate(SL)

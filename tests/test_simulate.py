@@ -247,8 +247,11 @@ def test_native_engine_is_used(paper_20s):
     st = paper_20s[0].stats
     assert st["jump_crossings"] > 0 and st["sliding_exits"] > 0
     assert st["arm_events"] == st["jump_crossings"] + st["sliding_exits"]
-    # held states released in the core (rewound to the root, no restart; ct_core.h)
+    # held states released in the core (rewound to the root, no restart; ct_core.h), and
+    # none leaves its box unseen afterwards: no output needed clipping (a released state's
+    # indicator started inactive at 0 and missed a graze back out: 2e-6 over theta_max[0])
     assert all(r.stats["releases"] >= 1 for r in paper_20s)
+    assert all("output_clip_max" not in r.stats for r in paper_20s)
 
 
 def test_states_held_on_a_bound_do_not_stall_the_core(cfg, model):

@@ -162,8 +162,8 @@ static int jacobian(pz_ct *h, double t, const double *y)
  * from step to step (1 after a new factorization), converged when |dy| min(1, crate)
  * <= newton_tol (so a first iteration may do), diverged when |dy| grows twice over.
  * SciPy's test (fail at a rate >= 1, or when the rate predicts a miss four iterations
- * ahead) failed nine Newton iterations in ten in sliding mode here, where the Filippov
- * field's lambda bends the field in tau_hat (docs/performance.md). */
+ * ahead) gave about one convergence failure per accepted step in sliding mode here, where
+ * the Filippov field's lambda bends the field in tau_hat (docs/performance.md). */
 static int newton(pz_ct *h, double t_new, double c, int *n_iter)
 {
     double dy_old = 0.0;
@@ -469,6 +469,27 @@ static void rewind_to(pz_ct *h, double tr)
     h->n_equal = 0;
 }
 
+/* The box indicators of the states just released (x - lo, hi - x: 0, the state is
+ * exactly on its bound) count as inside, so that the state leaving the box again is an
+ * event. Under the zero-is-inactive rule, a raw rate that grazes inward and turns back
+ * out within the first step let the state leave unseen (measured: 2e-6 over
+ * theta_max[0] = 1e-5 in the baseline's first microseconds). Exact here: the released
+ * state's Jacobian row is still the zero row of its held phase, so its first correction
+ * is c*rho, without rounding from the other rows (ct_dense_lu.h). */
+static void released_inside(pz_ct *h, const int *which)
+{
+    int i;
+    for (i = 0; i < PZ_NBOX2; i++)
+        if (which[i]) {
+            int j, b = i - i % 2;
+            for (j = b; j < b + 2; j++)
+                if (h->g_lo[j] == 0.0) {
+                    h->g_lo[j] = DBL_MIN;
+                    h->active[j] = 1;
+                }
+        }
+}
+
 /* Indicators at (t, x) as the new lower end of the event search; zeros inactive. */
 static int roots_from(pz_ct *h, double t, const double *x)
 {
@@ -602,6 +623,8 @@ int pz_ct_run(void *vh, int mode, double sigma, int armed, int cont, double t0, 
                         *status = -5;
                         break;
                     }
+                    if (r == 2)
+                        released_inside(h, which);
                     continue;
                 }
                 *t_ev = t_root;
