@@ -5,17 +5,18 @@ Two loops, both assembled only from ``piezoctl.symbolic`` functions:
 continuous (default)
     ``closed_loop_ct`` (compensated) or ``baseline_ct`` ("without compensator":
     the same adaptive controller (44)-(45) with v = tau_pd, no observer, no
-    network), integrated by CVODE (BDF, Newton with the exact Jacobian) on a
-    hybrid formulation (_CtSolver): the jump unit's switching surface
-    v'_nn = 0 is handled as a Filippov system (one-sided fields, a sliding
-    mode, located switching events) and the projection bounds as located
-    events that project the state onto the box. Tolerances per loop
-    (CT_TOLERANCES), chosen so that tighter ones change y by < 1e-6.
-    Engines: the compiled core (codegen.native_ct: the fields, Jacobians, event
-    indicators and signals generated to C and run by SUNDIALS CVODE with root
-    finding), or, without SUNDIALS/gcc, CasADi's CVODES on the same expressions,
-    with events found on the output grid. The first also hands an output
-    interval it cannot finish to the second.
+    network), integrated by an implicit BDF method (Newton with the exact
+    Jacobian) on a hybrid formulation (_CtSolver): the jump unit's switching
+    surface v'_nn = 0 is handled as a Filippov system (one-sided fields, a
+    sliding mode, located switching events) and each projection bound as a mode
+    (a state held on it or free, switched at located events). Tolerances per
+    loop (CT_TOLERANCES), chosen so that tighter ones change y by < 1e-6.
+    Engines: a compiled core (codegen.native_ct: the fields, Jacobians, event
+    indicators and signals generated to C; "native-bdf", the driver's own BDF
+    with root finding, by default, or "sundials-cvode", SUNDIALS CVODE on the
+    same fields), or, without gcc, CasADi's CVODES on the same expressions, with
+    events found on the output grid. A compiled core hands an output interval it
+    cannot finish to the CasADi path.
     It is the paper's loop and does not depend on Ts, which is why it is the
     default: the paper's figures come from a continuous-time design. The loop
     is stiff (eigenvalues to ~-1.7e6 rad/s next to ~0.1 rad/s), hence an
@@ -55,7 +56,7 @@ DIVERGENCE_Y_FACTOR = 100.0
 #: output sample spacing of the continuous loop (s); 1 ms resolves the 0.1 Hz
 #: reference (and its error) at 10^4 points per period.
 OUTPUT_DT = 1e-3
-#: per-loop CVODE tolerances (rtol, atol): the loosest at which 10x and 100x tighter
+#: per-loop integrator tolerances (rtol, atol): the loosest at which 10x and 100x tighter
 #: tolerances change y(t) by < 1e-6 in max norm over the 20 s scenario with the same
 #: sequence of mode changes, measured (docs/reproduction.md, "Convergence");
 #: test_simulate checks the factor-10 step
@@ -343,7 +344,8 @@ def _hybrid_fields(ode, x, t, s, ds, i_th, sigma, P, extra=None, aux=None):
 
 
 class _CtSolver:
-    """CVODE on a hybrid (Filippov) formulation of the continuous loop, with events.
+    """An implicit BDF integrator on a hybrid (Filippov) formulation of the continuous
+    loop, with events.
 
     The compensated loop's right-hand side f jumps where s = v'_nn changes sign (the
     k = 0 jump unit, a unit step in s), and every projected rate (theta_p_hat, mu_hat,
@@ -366,7 +368,11 @@ class _CtSolver:
       min(a_-, -a_+) < 0, an exit to the side whose field turned away; in both a
       projected state outside its box, where the state is projected onto the box
       (symbolic.projection.clip, bounds from p_ctrl) and CVODES restarts from it.
-      No output, and no state CVODES continues from, lies outside the box.
+      The compiled cores instead integrate the loop with each bound as a mode (a
+      clamp per projected state, _native_core): a free state's rate is its raw rate
+      past the bound too, the event is the bound crossed (clipped, then held), and a
+      held state's event is its raw rate turning inward (released).
+      No output, and no state an integrator continues from, lies outside the box.
     * fallback: an output interval the compiled core cannot finish is redone by the
       CasADi engine; one that cannot finish (CT_MAX_STEPS per output, after
       MAX_SPLIT_DEPTH halvings; not needed in the default scenario) is done by projected
@@ -395,7 +401,7 @@ class _CtSolver:
         self.t_end, self.ylim = math.inf, math.inf
         self._cont = False
         self.clamp = np.zeros(len(self.box_idx))     # the native core's box mode (_clamps)
-        # each solver its own CVODE instance on the shared, cached library: runs may interleave
+        # each solver its own integrator instance on the shared, cached library: runs may interleave
         from piezoctl.codegen import native_ct
         self.native = native_ct.NativeCt(*self._native_args, **NATIVE_OPTS) if self._native_args else None
         self._native_seen = self.native.stats.copy() if self.native else None
@@ -568,8 +574,8 @@ class _CtSolver:
         raise RuntimeError(f"more than {MAX_EVENTS_PER_INTERVAL} switching events at t = {t:.9g}")
 
     def _advance_native(self, xk, tk, m):
-        """Outputs tk + OUTPUT_DT*[1..r] by the compiled core: one CVODE run to the first
-        event (CVODE's root finding on the indicators of _indicator, and the arm test of
+        """Outputs tk + OUTPUT_DT*[1..r] by the compiled core: one run to the first event
+        it does not handle itself (root finding on the indicators of _indicator, the arm test of
         _scan), the transition in Python, and on. An output interval the core cannot
         finish is redone from its start by the CasADi path (_one), the mode restored."""
         n = min(m, self.n_chunk)
@@ -606,7 +612,7 @@ class _CtSolver:
                 n_ev += 1
                 x, t = self._native_event(x_ev, t_ev, which)
                 continue
-            # a CVODE failure (or an event storm): this interval by the CasADi path
+            # a core failure (or an event storm): this interval by the CasADi path
             self.stats["failed_cvodes_calls"] += 1
             self.sigma, self.sliding, self.armed = snap
             x0, t0 = (rows[-1][-1], tk + (j - 1) * OUTPUT_DT) if rows else (xk, tk)
@@ -621,7 +627,7 @@ class _CtSolver:
         return np.vstack(rows), np.concatenate(flags)
 
     def _clip_outputs(self, X):
-        """Outputs within CVODE's root-location tolerance before a bound crossing can lie
+        """Outputs within the root-location tolerance before a bound crossing can lie
         outside the box by ~|rate| x 1e-14 s; they are projected onto it (the largest move
         is reported as output_clip_max), so no output lies outside its box."""
         Z = X[:, self.box_idx]
@@ -633,7 +639,7 @@ class _CtSolver:
         return X
 
     def _native_event(self, x, t, which):
-        """Handle one located root (which: CVODE's root info) at (t, x)."""
+        """Handle one located root (which: the core's root info, CVODE's convention) at (t, x)."""
         nb = 2 * len(self.box_idx)
         if np.any(which[:nb]):
             return self._box_event(x), t
@@ -1147,8 +1153,8 @@ def metrics(res):
     if "v_dot_nn" in res.signals:
         st = res.stats
         m["sliding"] = dict(
-            note="Filippov sliding on v'_nn = 0 (k = 0 jump unit), integrated by CVODES on the "
-                 "sliding field f_- + lambda (f_+ - f_-); windows are [entry, exit] event times",
+            note="Filippov sliding on v'_nn = 0 (k = 0 jump unit), integrated (engine in "
+                 "solver_stats) on the sliding field f_- + lambda (f_+ - f_-); windows are [entry, exit] event times",
             sliding_time_s=st.get("sliding_time_s"), sliding_windows=st.get("sliding_windows"),
             transversal_crossings=st.get("jump_crossings"),
             fallback_time_s=st.get("fallback_time_s"), fallback_windows=st.get("fallback_windows"))
