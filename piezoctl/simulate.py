@@ -1082,9 +1082,11 @@ def simulate(cfg=None, loop="continuous", duration=None, compensated=True, *, pr
              block=200, compile_c=True, slide_h=SLIDE_H, engine="auto"):
     """Simulate the closed loop; returns a :class:`Result` (metrics: :func:`metrics`).
 
-    loop="continuous": CVODES on closed_loop_ct / baseline_ct (compensated=False),
-    tolerances :func:`ct_tolerances` (the loop's CT_TOLERANCES, or the config's tighter
-    ones) unless *rtol*/*atol* are given. loop="sampled": the firmware step
+    loop="continuous": the hybrid formulation of closed_loop_ct / baseline_ct
+    (compensated=False), tolerances :func:`ct_tolerances` (the loop's CT_TOLERANCES, or the
+    config's tighter ones) unless *rtol*/*atol* are given; *engine* "auto" (the compiled
+    BDF core, or CasADi's CVODES without gcc), "native" (the BDF core, required),
+    "cvode" (the SUNDIALS CVODE core, required) or "casadi". loop="sampled": the firmware step
     (compensated only); *measurement* (default: the config's [measurement] table)
     applies here only. *progress*: stream for progress lines (None = quiet).
     """
