@@ -70,13 +70,15 @@ CT_MAX_STEPS = 10_000
 #: integrates the one-sided extension, which can be stiff far beyond the surface; it
 #: gives up early and the interval with the event is redone alone (2x the measured max)
 CHUNK_MAX_STEPS = 4_000
-#: CVODE nonlin_conv_coeff (default 0.1): the Newton iteration stops when its
+#: the Newton test's tolerance of both compiled cores, in the error test's norm (CVODE's
+#: nonlin_conv_coeff, default 0.1): the Newton iteration stops when its
 #: correction is below this fraction of the local error test. At 0.1 the unconverged
 #: Newton error dominates here: 1e-3 is ~10x more accurate at the same rtol and cost
 #: (compensated [0, 5] s, rtol 1e-10: 3.2e-8 against 7.3e-7; docs/performance.md)
 NEWTON_COEFF = 1e-3
-#: further CVODE settings of the compiled core (codegen.native_ct.NativeCt); maxcor 5
-#: (default 3): with the tighter Newton test, fewer convergence failures (142 vs 187)
+#: further settings of the compiled cores (codegen.native_ct.NativeCt): maxord and maxcor
+#: (the Newton iteration limit) for both, dgmax and msbp for CVODE only; maxcor 5 (CVODE's
+#: default 3): with the tighter Newton test, fewer convergence failures (142 vs 187)
 NATIVE_OPTS = dict(maxord=5, dgmax=0.3, msbp=20, maxcor=5)
 #: the engine names in the stats of the two compiled cores (codegen.native_ct.CORES)
 NATIVE_ENGINES = {"bdf": "native-bdf", "cvode": "sundials-cvode"}
