@@ -1,17 +1,18 @@
 /* Host simulation core: a variable-order (1-5), quasi-constant-step BDF integrator with
  * the NDF error-constant modification (Shampine & Reichelt, "The MATLAB ODE suite",
- * SIAM J. Sci. Comput. 18(1), 1997; the formulation of SciPy's solve_ivp BDF, which it
- * follows step for step), Newton on I - c*J with a direct dense LU, and event location on
- * the step's interpolating polynomial (modified secant / Illinois, as CVODE's rootfinder).
- * It runs the right-hand sides, Jacobians and event functions that CasADi generates from
- * the symbolic model (ct_fields.c, written by codegen/native_ct.py) and exports the same
- * interface as ct_cvode_driver.c, which it replaces where speed matters: a 36-state
- * problem is too small for SUNDIALS' N_Vector indirection (docs/performance.md). Host
- * only, not firmware: it allocates once per instance, never inside a step.
+ * SIAM J. Sci. Comput. 18(1), 1997), in the formulation of SciPy's solve_ivp BDF
+ * (differences array, step and order selection, error estimate), with CVODE's Newton
+ * convergence test on I - c*J (a direct dense LU, ct_dense_lu.h), and event location on
+ * the step's interpolating polynomial (modified secant / Illinois, CVODE's rootfinder
+ * rules). It runs the right-hand sides, Jacobians and event functions that CasADi
+ * generates from the symbolic model (ct_fields.c, written by codegen/native_ct.py) and
+ * exports the same interface as ct_cvode_driver.c; at 36 states it is 2.4-2.7x faster
+ * than CVODE on the same fields (docs/performance.md). Host only, not firmware: it
+ * allocates once per instance, never inside a step.
  *
  * Modes, parameters and the root vector: ct_core.h. An indicator that is exactly zero
- * where a run starts (a state on its bound) is inactive until it leaves zero, as in
- * CVODE.
+ * where a run starts is inactive until it leaves zero, as in CVODE; the box indicators
+ * of a state released in the core count as inside (released_inside).
  */
 #include <float.h>
 #include <math.h>
