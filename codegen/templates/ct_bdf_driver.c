@@ -551,8 +551,7 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
         h->econst[i] = KAPPA[i] * h->gam[i] + 1.0 / (i + 1);
     }
     h->econst[MAXORD + 1] = 1.0 / (MAXORD + 2);
-    for (i = 0; i < NROOT; i++)
-        h->dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0;
+    ct_root_directions(h->dir);
     h->t_last = NAN;
     return h;
 }

@@ -115,6 +115,15 @@ static int ct_roots(ct_model *m, double t, const double *x, double *gout)
     return 0;
 }
 
+/* The root directions of the root vector: box and mode indicators count when they turn
+ * negative, restart indicators either way. */
+static void ct_root_directions(int *dir)
+{
+    int i;
+    for (i = 0; i < NROOT; i++)
+        dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0;
+}
+
 /* The mode a run starts in; 1 if it differs from the current one (the core restarts). */
 static int ct_set_mode(ct_model *m, int mode, double sigma, int armed, const double *clamp)
 {

@@ -119,7 +119,6 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
                 long msbp, int maxcor, const double *par, int npar)
 {
     int dir[NROOT];
-    int i;
     pz_ct *h = (pz_ct *)calloc(1, sizeof(pz_ct));
     if (!h)
         return NULL;
@@ -136,8 +135,7 @@ void *pz_ct_new(int jump, double rtol, double atol, long mxstep, double nlscoef,
         return NULL;
     }
     memset(N_VGetArrayPointer(h->y), 0, sizeof(double) * PZ_NX);
-    for (i = 0; i < NROOT; i++)
-        dir[i] = i < PZ_NBOX2 + 2 ? -1 : 0; /* box and mode: turning negative; restart: either way */
+    ct_root_directions(dir);
     if (CVodeInit(h->cv, rhs, 0.0, h->y) || CVodeSStolerances(h->cv, rtol, atol) || CVodeSetUserData(h->cv, h)
         || CVodeSetLinearSolver(h->cv, h->LS, h->A) || CVodeSetJacFn(h->cv, jac)
         || CVodeSetMaxNumSteps(h->cv, mxstep) || CVodeSetNonlinConvCoef(h->cv, nlscoef)
