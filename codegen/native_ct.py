@@ -1,14 +1,16 @@
-"""Host build of the continuous-loop simulator core: generated fields + SUNDIALS CVODE.
+"""Host build of the continuous-loop simulator cores: generated fields + a compiled integrator.
 
 The simulator (piezoctl.simulate) hands over, per mode, CasADi expressions in
 (t, x, p) for the right-hand side and the event indicators, and its output signals.
 p holds every number that may change between runs (the mode's side, the tolerances,
-the model's parameters), so one build serves every config of the same structure. Here the (dense) Jacobians are formed, everything is emitted as C by
-CasADi's code generator, and compiled with
-templates/ct_cvode_driver.c against the system SUNDIALS (Debian libsundials-dev,
-CVODE 6.x) into a shared library, cached by the hash of the sources and the
-command, and driven through ctypes. Nothing here knows the equations: it compiles
-what it is given.
+the clamps of the projection, the model's parameters), so one build serves every
+config of the same structure. Here the (dense) Jacobians are formed, everything is
+emitted as C by CasADi's code generator, and compiled with one of two drivers of the
+same interface (CORES: templates/ct_bdf_driver.c, the default, needs only gcc;
+templates/ct_cvode_driver.c, against the system SUNDIALS, Debian libsundials-dev,
+CVODE 6.x) into a shared library, cached by the hash of the sources and the command,
+and driven through ctypes. Nothing here knows the equations: it compiles what it is
+given.
 """
 from __future__ import annotations
 
@@ -44,7 +46,8 @@ DONE, EVENT, BAD_OUTPUT = 0, 1, 2
 
 
 class NativeUnavailable(RuntimeError):
-    """The SUNDIALS headers/libraries or gcc are missing (the caller falls back)."""
+    """gcc, or for the CVODE core the SUNDIALS headers/libraries, are missing, or the
+    build or the set-up failed (the caller falls back)."""
 
 
 def functions(t, x, p, modes: dict, signals) -> dict:
@@ -109,7 +112,7 @@ def build(t, x, p, modes: dict, nbox2: int, signals, nrs: int, core: str = "bdf"
 
 
 class NativeCt:
-    """One CVODE instance over the compiled fields (see ct_cvode_driver.c)."""
+    """One integrator instance over the compiled fields (either driver; ct_core.h)."""
 
     def __init__(self, so: Path, nx: int, nbox2: int, jump: bool, rtol, atol, mxstep, nlscoef, par, nrs,
                  maxord=5, dgmax=0.3, msbp=20, maxcor=3):
@@ -135,7 +138,7 @@ class NativeCt:
         self.h = L.pz_ct_new(int(jump), rtol, atol, int(mxstep), nlscoef, int(maxord), dgmax, int(msbp),
                              int(maxcor), par, par.size)
         if not self.h:
-            raise NativeUnavailable("pz_ct_new failed (CVODE setup)")
+            raise NativeUnavailable("pz_ct_new failed (integrator set-up)")
         self._t_ev, self._x_ev = np.zeros(1), np.zeros(nx)
         self._which, self._status = np.zeros(nbox2 + 2 + nrs, np.int32), np.zeros(2, np.int32)
         # steps, rhs, jac, etfails, ncfails, restarts, lsetups, newton its, arms, releases

@@ -665,13 +665,3 @@ out:
         stats[i] = h->stats[i];
     return k;
 }
-
-/* For diagnostics: [t, next step, order, t_lo] of the integrator. */
-void pz_ct_state(const void *vh, double *out)
-{
-    const pz_ct *h = (const pz_ct *)vh;
-    out[0] = h->t;
-    out[1] = h->h;
-    out[2] = (double)h->order;
-    out[3] = h->t_lo;
-}
