@@ -22,10 +22,16 @@ newlib's ``tanhf`` (which pulls in ``expm1f``: 808 B of flash and about a third
 of the cycles of a step on the Cortex-M4F). Its error against the exact tanh is
 measured over every float32 (tests/test_codegen.py) and is the tanh error
 constant of the float tolerances (codegen/f32_bound.py ``TANH_F32_ULP``/``TANH_F32_U``).
+:data:`EXPM1F_C` is the same for expm1 (newlib's ``expm1f``: 624 B, about 150 cycles),
+emitted where the tape has one (the sampled formulation); its bound, measured over every
+float32 (tests/test_expm1f.py), is ``EXPM1_F32_ULP``/``EXPM1_F32_U``. Hand-written: newlib's
+versions are the only float32 ones at hand, and their size and cost are the point.
 """
 from __future__ import annotations
 
 import re
+
+import casadi as ca
 
 #: double libm name -> float variant (C99 <math.h>)
 LIBM_F32 = {
@@ -117,6 +123,74 @@ static float piezo_ctrl_tanhf(float x)
     return x < 0.0f ? -1.0f : 1.0f;           /* |x| >= 16, +-Inf */
 }
 """
+
+#: Name of the generated float32 expm1 (a static function of piezo_ctrl_f32.c, emitted when
+#: the kernel has an expm1: the sampled formulation's phi_1 of the state).
+EXPM1F_NAME = "piezo_ctrl_expm1f"
+
+#: The float32 expm1 of the f32 controller kernel (newlib's expm1f: 624 B of flash and
+#: about 150 cycles on the Cortex-M4F). Monotone; NaN -> NaN, +-0 and |x| < 2^-25 -> x
+#: (expm1 x = x(1 + x/2 + ...), relative error < 2^-26), x <= -17.32868 (where
+#: e^x <= 2^-25 and the result rounds to -1) -> -1, x >= 88.7228394 -> +Inf. Otherwise
+#: e^x - 1 = 2^k (e^r - 1) + (2^k - 1), k = round-ish(x/ln 2) (the rounding point at
+#: 0.64 for x > 0: r in [-ln2/2, 0.64 ln2], so that k = 1 never meets the cancellation
+#: of 2 p + 1 with p near -0.29), r = x - k ln2_hi - k ln2_lo + c (Cody-Waite; ln2_hi
+#: has 15 bits so k*ln2_hi is exact; c, the rounding of the subtraction of the low part,
+#: recovered exactly, enters at first order), e^r - 1 = r + r^2 Q(r), Q of degree 5
+#: (minimax of (e^r - 1 - r)/r^2 on the reduced interval, relative to e^r - 1). For
+#: -24 <= k <= 24, 2^k p and 2^k - 1 are exact and one rounding forms the sum; beyond,
+#: ((p + 1) 2) 2^(k-1) (the -1 is below half an ulp: k <= 128 without overflow of 2^k)
+#: and (p + 1) 2^k - 1 (k = -25). Only + - * and compares in float, integer operations
+#: on the bit pattern, no libm call: host and Cortex-M4F round identically (-std=c99,
+#: no contraction), so one exhaustive host run measures both.
+EXPM1F_C = """\
+/* Float32 expm1 of the kernel (codegen/cgen_f32.py EXPM1F_C): max error 1.19 ulp
+ * (1.63 u = 2^-24 relative) against the exact expm1 over every float32, measured exhaustively
+ * (tests/test_expm1f.py); monotone; NaN -> NaN, +-0 -> +-0, -Inf -> -1, +Inf -> +Inf. */
+typedef char piezo_ctrl_expm1f_needs_32bit_unsigned[(sizeof(unsigned int) == sizeof(float)) ? 1 : -1];
+static float piezo_ctrl_expm1f(float x)
+{
+    union { float f; unsigned int u; } e;
+    float t, h, c, r, s, p;
+    int k;
+    e.f = x;
+    if ((e.u & 0x7fffffffu) - 0x33000000u < 0x0fb17218u) { /* 2^-25 <= |x| < 88.7228394 */
+        if (e.u >= 0xc18aa123u) return -1.0f;            /* x <= -17.3286800 (-Inf included) */
+        t = x * 1.4426950216293335f;                     /* 1/ln 2 */
+        k = (int)(x < 0.0f ? t - 0.5f : t + 0.36f);      /* -25..128, r in [-ln2/2, 0.64 ln2] */
+        t = (float)k;
+        h = x - t * 0.693145751953125f;                  /* ln 2 high part: exact */
+        c = t * 1.428606765330187e-06f;                  /* ln 2 low part */
+        r = h - c;
+        c = (h - r) - c;                                 /* the rounding of r, exactly */
+        s = r * r;
+        p = 0.00020668533397838473f;
+        p = p * r + 0.0013945719692856073f;
+        p = p * r + 0.00833198893815279f;
+        p = p * r + 0.04166628047823906f;
+        p = p * r + 0.16666671633720398f;
+        p = p * r + 0.5f;
+        p = r + (s * p + c);                             /* e^(r+c) - 1, |r| <= ln2/2 */
+        if (k > 24) {                                    /* 1 is below half an ulp */
+            e.u = (unsigned int)(k + 126) << 23;         /* 2^(k-1) */
+            return ((p + 1.0f) * 2.0f) * e.f;
+        }
+        if (k < -24) {
+            e.u = (unsigned int)(k + 127) << 23;
+            return (p + 1.0f) * e.f - 1.0f;
+        }
+        e.u = (unsigned int)(k + 127) << 23;             /* 2^k */
+        return e.f * p + (e.f - 1.0f);                   /* 2^k p exact, 2^k - 1 exact */
+    }
+    if ((e.u & 0x7fffffffu) < 0x33000000u || (e.u & 0x7fffffffu) > 0x7f800000u)
+        return x;                                        /* |x| < 2^-25, +-0, NaN */
+    return x < 0.0f ? -1.0f : x * 1.70141183e38f;       /* x <= -88.7: -1; x >= 88.7: +Inf */
+}
+"""
+
+#: Generated float32 functions of the f32 controller kernel, by CasADi operation: the
+#: tape emitter calls these instead of libm (codegen/tape.py ``calls``).
+GENERATED = {ca.OP_TANH: TANHF_NAME, ca.OP_EXPM1: EXPM1F_NAME}
 
 
 class CodegenError(RuntimeError):

@@ -16,7 +16,9 @@ error analysis, one instruction at a time, vectorised over the vectors:
   result (the figure used for newlib vs. numpy in tests/test_target.py); the
   controller's tanh is the generated ``piezo_ctrl_tanhf``, within
   ``TANH_F32_ULP`` = 1.07 ulp (measured over every float32, see below), passed
-  as ``tanh_ulp`` by the callers that bound the controller kernel;
+  as ``tanh_ulp`` by the callers that bound the controller kernel, and its expm1 the
+  generated ``piezo_ctrl_expm1f``, within ``EXPM1_F32_ULP`` = 1.19 ulp, passed as
+  ``expm1_ulp`` (the default, LIBM_ULP, bounds it too);
 * a constant is rounded to float32 once (the C literal carries ``f``);
 * a comparison is exact, but if its operands' difference lies within their
   error bound the float code may take the other branch: the vector is then
@@ -59,6 +61,19 @@ TANH_F32_ULP = 1.07
 #: 1.6685 u at x = 0x1.8326dp-1 (2^-12 < |x| < 0.75: 1.4624 u; |x| <= 2^-12 returns x:
 #: relative error x^2/3 < 0.34 u).
 TANH_F32_U = 1.67
+#: Error bound of the generated float32 expm1 (codegen/cgen_f32.py EXPM1F_C, called by the
+#: f32 controller kernel for every tape expm1: the sampled formulation's phi_1, and its
+#: parameter-only ones in init) against the exact expm1, in float32 ulp of the result, as
+#: TANH_F32_ULP. Measured the same way: every float32 x with 2^-25 <= |x| < 88.7228394 and
+#: x > -17.32868 (the rest returns x, -1 or +Inf, checked value by value), host build
+#: (-std=c99, no contraction) against glibc's double expm1: max 1.1840 ulp at
+#: x = 0x1.118b52p+4 (k = 25, where (p + 1) 2 2^24 rounds twice; x < 0: 0.8475 ulp),
+#: rounded up here. Below LIBM_ULP, which the bound keeps for newlib's expm1f (the plant).
+#: tests/test_expm1f.py repeats the exhaustive measurement (slow profile) and a dense one.
+EXPM1_F32_ULP = 1.19
+#: The same relative to the exact result, in u = 2^-24: max 1.6288 u at x = 0x1.19debcp+0
+#: (x < 0: 1.3817 u).
+EXPM1_F32_U = 1.63
 
 _OP = {getattr(ca, n): n[3:] for n in dir(ca) if n.startswith("OP_")}
 
@@ -110,8 +125,9 @@ def _minmax(op, a, b, ea, eb):
     return r, np.where(certain_a, ea, np.where(certain_b, eb, np.maximum(ea, eb)))
 
 
-def _arith(op, a, b, ea, eb, tanh_ulp=LIBM_ULP):
-    """(value, error) of one arithmetic instruction (tanh within tanh_ulp ulp)."""
+def _arith(op, a, b, ea, eb, tanh_ulp=LIBM_ULP, expm1_ulp=LIBM_ULP):
+    """(value, error) of one arithmetic instruction (tanh within tanh_ulp ulp, expm1
+    within expm1_ulp)."""
     with np.errstate(all="ignore"):
         if op == "ADD":
             r = a + b
@@ -144,7 +160,7 @@ def _arith(op, a, b, ea, eb, tanh_ulp=LIBM_ULP):
         if op == "EXPM1":
             # d/da expm1(a) = exp(a): the propagated error is exp(a)*expm1(ea) at most
             r = np.expm1(a)
-            return r, np.exp(a) * np.expm1(ea) + _libm_err(r)
+            return r, np.exp(a) * np.expm1(ea) + _libm_err(r, expm1_ulp)
         if op == "TANH":
             r = np.tanh(a)
             # tanh' = 1 - tanh^2 <= 1, and smaller away from 0
@@ -176,7 +192,7 @@ def _compare(op, a, b, ea, eb):
     return res.astype(float), near
 
 
-def _eval_tape(fn, inputs, n, flip=None, tanh_ulp=LIBM_ULP):
+def _eval_tape(fn, inputs, n, flip=None, tanh_ulp=LIBM_ULP, expm1_ulp=LIBM_ULP):
     """Evaluate fn's tape on the numeric inputs; see f32_bound.
 
     ``flip`` maps instruction index -> boolean row mask of comparisons to
@@ -217,7 +233,7 @@ def _eval_tape(fn, inputs, n, flip=None, tanh_ulp=LIBM_ULP):
         else:
             b = val[i[1]] if len(i) > 1 else None
             eb = err[i[1]] if len(i) > 1 else None
-            val[o[0]], err[o[0]] = _arith(op, val[i[0]], b, err[i[0]], eb, tanh_ulp)
+            val[o[0]], err[o[0]] = _arith(op, val[i[0]], b, err[i[0]], eb, tanh_ulp, expm1_ulp)
         if o and op != "OUTPUT":
             if unit_out:  # both the exact and the float value lie in [-1, 1]
                 err[o[0]] = np.minimum(err[o[0]], 1 + np.abs(val[o[0]]))
@@ -238,16 +254,17 @@ def _unit_bounded(op, i, unit) -> bool:
     return False
 
 
-def f32_bound(fn: ca.Function, inputs, tanh_ulp: float = LIBM_ULP) -> Bound:
+def f32_bound(fn: ca.Function, inputs, tanh_ulp: float = LIBM_ULP, expm1_ulp: float = LIBM_ULP) -> Bound:
     """Float32 error bound of every output of ``fn`` at each input row.
 
     ``inputs``: one (n, nnz_in(i)) array per input (already float32-rounded);
     ``tanh_ulp``: error of the C's tanh (TANH_F32_ULP for the controller kernel,
-    which calls the generated piezo_ctrl_tanhf; libm's LIBM_ULP otherwise).
+    which calls the generated piezo_ctrl_tanhf; libm's LIBM_ULP otherwise); ``expm1_ulp``
+    likewise (EXPM1_F32_ULP for the controller kernel's piezo_ctrl_expm1f).
     """
     inputs = [np.atleast_2d(np.asarray(x, dtype=float)) for x in inputs]
     n = inputs[0].shape[0]
-    outs, errs, near_at = _eval_tape(fn, inputs, n, tanh_ulp=tanh_ulp)
+    outs, errs, near_at = _eval_tape(fn, inputs, n, tanh_ulp=tanh_ulp, expm1_ulp=expm1_ulp)
     near = np.zeros(n, dtype=bool)
     for mask in near_at.values():
         near |= mask
@@ -257,7 +274,7 @@ def f32_bound(fn: ca.Function, inputs, tanh_ulp: float = LIBM_ULP) -> Bound:
         flips = [{k: m} for k, m in near_at.items() if m.any()]
         if len(flips) > 1:
             flips.append({k: m for k, m in near_at.items() if m.any()})
-        alts = [_eval_tape(fn, inputs, n, flip=f, tanh_ulp=tanh_ulp)[:2] for f in flips]
+        alts = [_eval_tape(fn, inputs, n, flip=f, tanh_ulp=tanh_ulp, expm1_ulp=expm1_ulp)[:2] for f in flips]
     return Bound(outs, errs, alts, near)
 
 

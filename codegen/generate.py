@@ -35,11 +35,12 @@ import piezoctl
 from piezoctl.config import config_hash
 
 from . import c_checks, cgen_f32
-from .tape import emit_kernel
+from .tape import HOIST_ARG, emit_kernel, hoisted_count
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 PRECISIONS = {"float": ("f32", "float", "f"), "double": ("f64", "double", "")}
 CTRL_KERNEL, PLANT_KERNEL = "piezo_ctrl_kernel", "piezo_plant_kernel"
+PRECOMPUTE = "piezo_ctrl_precompute"  #: the step's parameter-only values (codegen/tape.py precompute_c)
 
 #: Traceability: paper equation -> symbolic function -> controller output it determines.
 #: (Metadata only: the equations themselves live in symbolic/.)
@@ -185,14 +186,34 @@ def _ctrl_c(M, cfg, prec: str, kernel_src: str, ws: dict) -> str:
     sfx, real, lit = PRECISIONS[prec]
     return _tmpl("piezo_ctrl.c.in").substitute(
         STAMP=stamp(cfg), SFX=sfx, SFXU=sfx.upper(), REAL=real, KERNEL=kernel_src,
-        MATH=(cgen_f32.TANHF_C + "\n") if prec == "float" else "",
+        MATH=_math(kernel_src) if prec == "float" else "",
         KNAME=f"{CTRL_KERNEL}_{sfx}", KSZ_ARG=ws["sz_arg"], KSZ_RES=ws["sz_res"], KSZ_IW=ws["sz_iw"],
         KSZ_W=ws["sz_w"], NINIT=sum(n for _, n in _init_fields(M)), HALF=_c_lit(0.5, lit),
         CHECK_PARAMS=c_checks.init_check_function(M, cfg, _init_fields(M), real, sfx, lit),
         CHECK_STATE=c_checks.state_check_function(M, _init_fields(M), real, sfx),
         START=c_checks.start_state(M, _init_fields(M), lit),
         COMMIT=string.Template(COMMIT_LOOP).substitute(SFX=sfx, REAL=real, ZERO=_c_lit(0.0, lit)),
-        KNX=M.layouts["x_ctrl"].size, KNP=M.layouts["p_ctrl"].size)
+        KNX=M.layouts["x_ctrl"].size, KNP=M.layouts["p_ctrl"].size, **_precompute_parts(ws["nc"], sfx, real))
+
+
+def _precompute_parts(nc: int, sfx: str, real: str) -> dict:
+    """The template pieces that compute the step's parameter-only values in init and pass
+    them to the kernel (empty when the step has none)."""
+    if not nc:
+        return dict(PRE_CHECK="", PRE_CALL="", PRE_ARG="")
+    return dict(
+        PRE_CHECK=(f"typedef char piezo_ctrl_chk_c_{sfx}[\n    (sizeof(((piezo_ctrl_instance_{sfx} *)0)->c) == "
+                   f"PIEZO_CTRL_NC_{sfx.upper()} * sizeof({real})) ? 1 : -1];\n"),
+        PRE_CALL=f"    {PRECOMPUTE}_{sfx}(S->p, S->c); /* the step's parameter-only values */\n",
+        PRE_ARG=f"    S->arg[{HOIST_ARG}] = S->c;\n")
+
+
+def _math(kernel_src: str) -> str:
+    """The generated float32 functions the float kernel calls (codegen/cgen_f32.py)."""
+    out = cgen_f32.TANHF_C + "\n"
+    if f"{cgen_f32.EXPM1F_NAME}(" in kernel_src:
+        out += cgen_f32.EXPM1F_C + "\n"
+    return out
 
 
 def _work_sizes(ws: dict) -> dict:
@@ -210,7 +231,11 @@ def _ctrl_h(M, cfg, precs, ws_all, line_maps) -> str:
             PARAM_MEMBERS=_struct_members(M.layouts["p_ctrl"], real),
             INIT_MEMBERS="\n".join(f"        {real} {f};" if n == 1 else f"        {real} {f}[{n}];"
                                    for f, n in _init_fields(M)),
-            DEFAULT=_initializer(M, lit), **_work_sizes(ws_all[prec])))
+            DEFAULT=_initializer(M, lit), **_work_sizes(ws_all[prec]),
+            PRE_MEMBER=(f"    {real} c[{ws_all[prec]['nc']}];"
+                        f"{' ' * max(1, 21 - len(real) - len(str(ws_all[prec]['nc'])))}"
+                        "/* the step's parameter-only values (init computes them) */\n"
+                        if ws_all[prec]["nc"] else "")))
     tgt = cfg["target"]
     return _tmpl("piezo_ctrl.h.in").substitute(
         STAMP=stamp(cfg), NX=M.layouts["x_ctrl"].size,
@@ -226,8 +251,13 @@ def _ctrl_internal_h(M, cfg, precs, ws_all) -> str:
     parts = []
     for prec in precs:
         sfx, real, _ = PRECISIONS[prec]
+        nc = ws_all[prec]["nc"]
         parts.append(_tmpl("piezo_ctrl_internal_api.h.in").substitute(
-            SFX=sfx, SFXU=sfx.upper(), REAL=real, **_work_sizes(ws_all[prec])))
+            SFX=sfx, SFXU=sfx.upper(), REAL=real, **_work_sizes(ws_all[prec]), PRE_DECL=(
+                f"/* The step's {nc} parameter-only values (codegen/tape.py hoisted_nodes): init computes\n"
+                f" * them into S->c; the raw kernel reads them as arg[{HOIST_ARG}] (compute them with this\n"
+                f" * function from the packed parameters first). */\n#define PIEZO_CTRL_NC_{sfx.upper()} {nc}\n"
+                f"void {PRECOMPUTE}_{sfx}(const {real} *p, {real} *c);\n" if nc else "")))
     return _tmpl("piezo_ctrl_internal.h.in").substitute(
         STAMP=stamp(cfg), NP=M.layouts["p_ctrl"].size,
         P_DEFINES=_layout_defines(M.layouts["p_ctrl"], "PIEZO_CTRL_P"), INTERNAL="".join(parts))
@@ -291,8 +321,9 @@ def _python_model(M, cfg) -> str:
     return json.dumps(doc, indent=1, sort_keys=True) + "\n"
 
 
-def _c_abi(M, cfg, precs) -> str:
+def _c_abi(M, cfg, precs, nc: int) -> str:
     doc = {
+        "n_precomputed": nc,
         "stamp": stamp(cfg),
         "params": [[f, n] for f, n in M.layouts["p_ctrl"].fields],
         "init": [[f, n] for f, n in _init_fields(M)],
@@ -317,8 +348,9 @@ def _status_defines() -> str:
 
 
 # ------------------------------------------------------------------ render / write / check
-def render(cfg, precisions=("float", "double")) -> dict:
-    """{relative path: bytes} of the whole generated tree for *cfg*."""
+def render(cfg, precisions=("float", "double"), hoist: bool = True) -> dict:
+    """{relative path: bytes} of the whole generated tree for *cfg*. ``hoist=False`` computes
+    the parameter-only values in the step (the reference of the bit-for-bit test)."""
     precs = [p for p in ("float", "double") if p in precisions]
     M = piezoctl.build_model(cfg)
     kc = {}
@@ -329,9 +361,11 @@ def render(cfg, precisions=("float", "double")) -> dict:
             name = f"{base}_{sfx}"
             kf = kernel_function(M, key, name)
             dump = casadi_dump(kf, real)
-            if key == "controller_step":  # the firmware step: typed selects (see emit_kernel)
-                dump = emit_kernel(dump, kf, real)
-            store[prec] = (cgen_f32.postprocess(dump, name, real), cgen_f32.work_sizes(dump, name))
+            nc = 0
+            if key == "controller_step":  # the firmware step: typed selects, hoisting (see emit_kernel)
+                nc = hoisted_count(kf) if hoist else 0
+                dump = emit_kernel(dump, kf, real, f"{PRECOMPUTE}_{sfx}" if nc else None)
+            store[prec] = (cgen_f32.postprocess(dump, name, real), dict(cgen_f32.work_sizes(dump, name), nc=nc))
     files = {}
     line_maps = {}
     for prec in precs:
@@ -347,7 +381,7 @@ def render(cfg, precisions=("float", "double")) -> dict:
     files["c/piezo_plant_internal.h"] = _plant_internal_h(cfg, precs)
     files["c/README.md"] = _tmpl("c_README.md.in").substitute(STAMP=stamp(cfg))
     files["python/piezo_model.json"] = _python_model(M, cfg)
-    files["python/c_abi.json"] = _c_abi(M, cfg, precs)
+    files["python/c_abi.json"] = _c_abi(M, cfg, precs, kc[precs[0]][1]["nc"])
     files["python/piezo_model.py"] = _tmpl("piezo_model.py.in").substitute(STAMP=stamp(cfg))
     files["README.md"] = _tmpl("README.md.in").substitute(
         STAMP=stamp(cfg), PRECISIONS=", ".join(precs),

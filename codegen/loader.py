@@ -64,6 +64,7 @@ class HostLib:
         self._check_abi(size)
         abi = json.loads((Path(gen_dir) / "python" / "c_abi.json").read_text(encoding="utf-8"))
         self.status = abi["status"]
+        self.nc = int(abi.get("n_precomputed", 0))  # the step's parameter-only values (arg[4])
         self.params_fields, self.init_fields, self.x_fields = abi["params"], abi["init"], abi["x_ctrl"]
         self.nx = sum(n for _, n in self.x_fields)
         self.np_ = sum(n for _, n in self.params_fields)
@@ -108,6 +109,9 @@ class HostLib:
         self._state.restype, self._state.argtypes = P(self.ct), [vp]
         self._kernel = getattr(L, f"piezo_ctrl_kernel_{s}")
         self._kernel.restype = ctypes.c_int
+        if self.nc:
+            self._precompute = getattr(L, f"piezo_ctrl_precompute_{s}")
+            self._precompute.restype, self._precompute.argtypes = None, [P(self.ct), P(self.ct)]
         self._plant = getattr(L, f"piezo_plant_step_{s}")
         self._plant.restype = ctypes.c_int
         self._plant.argtypes = [P(self.ct), self.ct, self.ct, self.ct, P(self.ct), P(self.ct)]
@@ -131,10 +135,15 @@ class HostLib:
 
     # ---------------------------------------------------------------- raw kernel
     def kernel(self, x, meas, ref, p):
-        """Raw CasADi kernel: (x_next, v, tau_pd, saturated), in this precision."""
+        """Raw CasADi kernel: (x_next, v, tau_pd, saturated), in this precision (its
+        parameter-only values computed from p first, as init does)."""
         ins = [self.arr(a) for a in (x, meas, ref, p)]
+        if self.nc:
+            c = np.zeros(self.nc, dtype=self.np)
+            self._precompute(ins[3][1], c.ctypes.data_as(ctypes.POINTER(self.ct)))
+            ins.append((c, c.ctypes.data_as(ctypes.POINTER(self.ct))))
         outs = [np.zeros(n, dtype=self.np) for n in (self.nx, 1, 1, 1)]
-        argv = (ctypes.POINTER(self.ct) * 4)(*[c for _, c in ins])
+        argv = (ctypes.POINTER(self.ct) * len(ins))(*[c for _, c in ins])
         resv = (ctypes.POINTER(self.ct) * 4)(*[o.ctypes.data_as(ctypes.POINTER(self.ct)) for o in outs])
         w = (self.ct * 256)()
         iw = (ctypes.c_int * 256)()

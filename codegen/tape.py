@@ -27,10 +27,16 @@ from . import cgen_f32
 # * statement order: the tape's, with nodes pulled forward where that shortens
 #   live ranges (_schedule; dataflow order, so the same values);
 # * fmin/fmax as compare-and-select (_MINMAX), the negation of a comparison
-#   inlined at its uses, tanh as the generated float32 tanh in the float build
-#   (cgen_f32.TANHF_C);
+#   inlined at its uses, tanh and expm1 as the generated float32 functions in the
+#   float build (cgen_f32.TANHF_C, EXPM1F_C);
 # * the non-finite check of the result (finite_check): z += r*0 for every stored
-#   computed output r, and the kernel returns 1 if z is NaN.
+#   computed output r, and the kernel returns 1 if z is NaN;
+# * parameter-only values (hoisted_nodes): the costly nodes whose operands depend on
+#   the parameter input and constants only are computed by a second function
+#   (precompute_c: init calls it once) from the same nodes, and the step reads them
+#   as an input (arg[HOIST_ARG]); same operations on the same operands in the same
+#   precision, so the same values (tests/test_codegen.py compares the two builds bit
+#   for bit), and the tape the error analysis walks is the same tape.
 # Locals are reused once dead; the compiler allocates registers.
 
 _BOOL_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_NOT: "!", ca.OP_AND: "&&", ca.OP_OR: "||",
@@ -45,6 +51,11 @@ _CALL1 = {ca.OP_SQ: "casadi_sq", ca.OP_FABS: "casadi_fabs", ca.OP_TANH: "tanh", 
 #: rejects the step. NaN cannot arise from finite inputs except through an overflow.
 _MINMAX = {ca.OP_FMIN: "<", ca.OP_FMAX: ">"}
 _SELECT = -1  # pseudo-op: (c ? a : b)
+#: Operations worth computing once per parameter set rather than every step: libm calls
+#: (tens to hundreds of cycles on the Cortex-M4F) and VDIV/VSQRT (14 cycles each).
+_COSTLY = {ca.OP_EXP, ca.OP_EXPM1, ca.OP_DIV, ca.OP_SQRT, ca.OP_TANH}
+PARAM_INPUT = 3  #: arg index of the packed parameters p (arg = {x, meas, ref, p})
+HOIST_ARG = 4    #: arg index of the precomputed parameter-only values
 
 
 def _const_lit(v: float) -> str:
@@ -150,11 +161,96 @@ def _schedule(live, deps):
     return order
 
 
-def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) -> str:
+def _prepared(f: ca.Function):
+    nodes, outs = _tape_nodes(f)
+    _fuse_selects(nodes)
+    return nodes, outs
+
+
+def hoisted_nodes(nodes, outs, param_input: int = PARAM_INPUT) -> list[int]:
+    """The parameter-only nodes the step reads precomputed, in tape order.
+
+    A node is parameter-only if its operands are, down to the parameter input and
+    constants. Hoisted: each real-valued parameter-only node that a node of the step
+    (one depending on the state, the measurement or the reference) reads, and whose
+    operand cone holds a costly operation (_COSTLY). A comparison read by the step, or a
+    parameter-only output (its non-finite check stays in the step), is computed in the
+    step as before, and the same rule applies to its operands. Parameter-only nodes
+    without a costly operation stay in the step (a load costs as much as the multiply)."""
+    live = _live(nodes, outs)
+    param, costly = {}, {}
+    for k in sorted(live):  # SSA: operands have smaller indices
+        op, args, extra = nodes[k]
+        if op == ca.OP_INPUT:
+            param[k] = extra[0] == param_input
+        else:
+            param[k] = op == ca.OP_CONST or all(param[a] for a in args)
+        costly[k] = param[k] and (op in _COSTLY or any(costly[a] for a in args))
+    stored = {k for _, _, k in outs}
+    todo = [a for k in live if not param[k] for a in nodes[k][1] if param[a]]
+    todo += [k for k in stored if param[k]]
+    hoisted, seen = set(), set()
+    while todo:
+        k = todo.pop()
+        if k in seen or not costly[k]:
+            continue
+        seen.add(k)
+        if nodes[k][0] in _BOOL_OPS or k in stored:
+            todo += [a for a in nodes[k][1] if param[a]]
+        else:
+            hoisted.add(k)
+    return sorted(hoisted)
+
+
+def hoisted_count(f: ca.Function) -> int:
+    """How many parameter-only values the step of f reads precomputed."""
+    return len(hoisted_nodes(*_prepared(f)))
+
+
+def tape_c_body(f: ca.Function, calls: dict | None = None, finite_check: bool = False,
+                hoist: bool = False) -> str:
     """C statements evaluating f's tape (arg/res as in CasADi's calling convention).
 
-    ``tanh`` is the function called for OP_TANH (the float build passes
-    cgen_f32.TANHF_NAME, the generated float32 tanh). With ``finite_check`` the
+    With ``hoist`` the nodes of :func:`hoisted_nodes` are read from
+    ``arg[HOIST_ARG]`` (what :func:`precompute_c` writes, in that order) instead of
+    being computed, and the nodes only they needed are not emitted.
+    """
+    nodes, outs = _prepared(f)
+    if hoist:
+        for i, k in enumerate(hoisted_nodes(nodes, outs)):
+            nodes[k] = (ca.OP_INPUT, (), (HOIST_ARG, i))
+    return _body(nodes, outs, calls or {}, finite_check)
+
+
+def precompute_c(f: ca.Function, name: str, calls: dict | None = None) -> tuple[str, int]:
+    """(C function ``void name(const casadi_real *p, casadi_real *c)``, number of values):
+    c[i] = the i-th node of :func:`hoisted_nodes`, computed from the packed parameters p
+    by the same tape statements the step would otherwise execute (empty text for none)."""
+    nodes, outs = _prepared(f)
+    hoisted = hoisted_nodes(nodes, outs)
+    if not hoisted:
+        return "", 0
+
+    def inp(i, j):
+        if i != PARAM_INPUT:
+            raise ValueError("tape emitter: a hoisted node reads a non-parameter input")
+        return f"p[{j}]"
+
+    body = _body(nodes, [(0, i, k) for i, k in enumerate(hoisted)], calls or {}, False, inp,
+                 lambda i, j: f"c[{j}]")
+    doc = (f"/* The step's parameter-only values (codegen/tape.py hoisted_nodes): the same tape\n"
+           f" * statements, computed once per parameter set (init) instead of every step. */\n")
+    return (doc + f"CASADI_SYMBOL_EXPORT void {name}(const casadi_real* p, casadi_real* c) {{\n"
+            + body + "\n}", len(hoisted))
+
+
+def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> str:
+    """The statements of tape_c_body for prepared nodes/outputs; ``inp(i, j)`` and
+    ``out(i, j)`` name an input and an output element (default arg[i][j], res[i][j]).
+
+    ``calls`` maps a CasADi operation to the C function called for it instead of
+    libm's (the float build: cgen_f32.GENERATED, the generated float32 tanh and
+    expm1). With ``finite_check`` the
     body also accumulates ``z += r*0.`` right after each computed real output r is
     stored (r*0 is NaN iff r is NaN or +-Inf, else +-0: IEEE, never -ffast-math) and
     the caller returns on z (see emit_kernel). Outputs that are inputs or constants
@@ -168,8 +264,8 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
     ints), as CasADi does: a thousand single-use names cost the compiler nothing but
     make cppcheck's value-flow analysis about 8x slower.
     """
-    nodes, outs = _tape_nodes(f)
-    _fuse_selects(nodes)
+    inp = inp or (lambda i, j: f"arg[{i}][{j}]")
+    out = out or (lambda i, j: f"res[{i}][{j}]")
     live = _live(nodes, outs)
     is_bool = [op in _BOOL_OPS for op, _, _ in nodes]
     not_of_bool = {k for k in live if nodes[k][0] == ca.OP_NOT and is_bool[nodes[k][1][0]]}
@@ -203,7 +299,7 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
 
     def real(k):
         if nodes[k][0] == ca.OP_INPUT:  # read at each use: a re-load is cheaper than a spill
-            return "arg[{}][{}]".format(*nodes[k][2])
+            return inp(*nodes[k][2])
         if nodes[k][0] == ca.OP_CONST:
             return _const_lit(nodes[k][2])
         return f"({truth(k)}?1.:0.)" if is_bool[k] else name(k)
@@ -219,7 +315,7 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
     lines = []
     for i, j, k in outs:  # outputs that are inputs or constants: first, no local
         if base(k) in virtual:
-            lines.append(f"  res[{i}][{j}]={real(k)};")
+            lines.append(f"  {out(i, j)}={real(k)};")
     for k in order:
         op, a, extra = nodes[k]
         if op in _BIN:
@@ -228,8 +324,8 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
             e = f"(-{real(a[0])})"
         elif op == ca.OP_TWICE:
             e = f"(2.*{real(a[0])})"
-        elif op == ca.OP_TANH:
-            e = f"{tanh}({real(a[0])})"
+        elif op in calls:
+            e = f"{calls[op]}({real(a[0])})"
         elif op in _CALL1:
             e = f"{_CALL1[op]}({real(a[0])})"
         elif op in _MINMAX:  # a compare and a select, no libm call (NaN: see _MINMAX)
@@ -255,7 +351,7 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
                 free[is_bool[x]].append(names[x])
         allocate(k)
         lines.append(f"  {name(k)}={e};")
-        lines += [f"  res[{i}][{j}]={real(o)};" for i, j, o in stores.get(k, [])]
+        lines += [f"  {out(i, j)}={real(o)};" for i, j, o in stores.get(k, [])]
         if finite_check and k in stores and not is_bool[k]:
             lines.append(f"  z+={name(k)}*0.;")
         if k not in last:  # only stored: dead now
@@ -266,16 +362,26 @@ def tape_c_body(f: ca.Function, tanh: str = "tanh", finite_check: bool = False) 
     return "\n".join(head + lines)
 
 
-def emit_kernel(dump: str, f: ca.Function, real: str = "double") -> str:
+def emit_kernel(dump: str, f: ca.Function, real: str = "double", precompute: str | None = None) -> str:
     """CasADi's dump with the body of its tape function replaced by :func:`tape_c_body`.
 
     The kernel returns 0, or 1 if a computed output is not finite (CasADi's
     convention: non-zero is a failed evaluation); piezo_ctrl_step then does not
-    commit the result."""
+    commit the result. With ``precompute`` (a function name) the parameter-only
+    values are hoisted: the kernel reads them from arg[HOIST_ARG] (its work sizes say
+    so), and :func:`precompute_c`'s function of that name follows the kernel."""
     m = re.search(r"(static int casadi_f0\(const casadi_real\*\* arg, casadi_real\*\* res, "
                   r"casadi_int\* iw, casadi_real\* w, int mem\) \{\n)(.*?)(\n  return 0;\n\})", dump, flags=re.S)
     if not m or dump.count("static int casadi_f") != 1:
         raise ValueError("tape emitter: CasADi dump does not have the expected single casadi_f0")
-    tanh = cgen_f32.TANHF_NAME if real == "float" else "tanh"
+    calls = cgen_f32.GENERATED if real == "float" else {}
     ret = "\n  return z<=0. ? 0 : 1;\n}"
-    return dump[:m.start(2)] + tape_c_body(f, tanh, True) + ret + dump[m.end(3):]
+    pre, n = precompute_c(f, precompute, calls) if precompute else ("", 0)
+    text = dump[:m.start(2)] + tape_c_body(f, calls, True, hoist=n > 0) + ret + (
+        "\n\n" + pre if pre else "") + dump[m.end(3):]
+    if n:
+        text, k = re.subn(r"(if ?\(sz_arg\) \*sz_arg = )(\d+);",
+                          lambda w: f"{w.group(1)}{max(int(w.group(2)), HOIST_ARG + 1)};", text)
+        if k != 1:
+            raise ValueError("tape emitter: CasADi dump does not have the expected work sizes")
+    return text

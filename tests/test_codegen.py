@@ -17,6 +17,8 @@ from piezoctl.codegen import cgen_f32, host, loader
 from piezoctl.codegen import generate as g
 from piezoctl.config import config_hash
 
+import _fp_harness
+
 REPO = Path(__file__).resolve().parents[1]
 DOUBLE_LIBM = set(cgen_f32.LIBM_F32)  # exp, tanh, fabs, fmin, ... (double names)
 
@@ -288,24 +290,12 @@ int main(int argc, char **argv) {
 @pytest.fixture(scope="module")
 def tanh_exe(tmp_path_factory):
     need(host.CC)
-    d = tmp_path_factory.mktemp("tanh")
-    (d / "tanh_check.c").write_text(TANH_HARNESS.replace("@TANHF@", cgen_f32.TANHF_C))
-    exe = d / "tanh_check"
-    # -std=c99: no contraction, one IEEE single operation per C operation, as on the M4F
-    host.run([host.CC, "-std=c99", "-O2", "-ffp-contract=off", "-Wall", "-Wextra", "-Werror",
-              d / "tanh_check.c", "-o", exe, "-lm"], "tanh harness")
-    return exe
+    return _fp_harness.build(TANH_HARNESS.replace("@TANHF@", cgen_f32.TANHF_C), tmp_path_factory.mktemp("tanh"),
+                             "tanh_check")
 
 
 def _tanh_runs(exe, argsets):
-    procs = [subprocess.Popen([str(exe), *a], stdout=subprocess.PIPE, text=True) for a in argsets]
-    rows = []
-    for p in procs:
-        out, _ = p.communicate(timeout=600)
-        assert p.returncode == 0
-        f = out.split()
-        rows.append((float(f[0]), float.fromhex(f[1]), float(f[2]), float.fromhex(f[3]), *map(int, f[4:])))
-    return rows
+    return _fp_harness.runs(exe, argsets, timeout=600)
 
 
 def _assert_within_bound(rows):

@@ -101,16 +101,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:168; piezo_ctrl_f64.c:126
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:171; piezo_ctrl_f64.c:129
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:462; piezo_ctrl_f64.c:420
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:444; piezo_ctrl_f64.c:402
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:481; piezo_ctrl_f64.c:439
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:639-1047; piezo_ctrl_f64.c:597-1005
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1083; piezo_ctrl_f64.c:1041
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1120; piezo_ctrl_f64.c:1078
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:515-591; piezo_ctrl_f64.c:473-549
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:465; piezo_ctrl_f64.c:423
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:447; piezo_ctrl_f64.c:405
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:484; piezo_ctrl_f64.c:442
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:642-1050; piezo_ctrl_f64.c:600-1008
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:1086; piezo_ctrl_f64.c:1044
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:1123; piezo_ctrl_f64.c:1081
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:518-594; piezo_ctrl_f64.c:476-552
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H

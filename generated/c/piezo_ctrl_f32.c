@@ -8,7 +8,10 @@
  * emitted operation by operation (codegen/tape.py tape_c_body) into
  * CasADi's kernel frame (codegen/cgen_f32.py): no NULL tests per access, and
  * in the float build f-suffixed literals, no double operation, and the
- * generated float32 tanh (piezo_ctrl_tanhf) instead of libm's. Part 2 is the
+ * generated float32 tanh (piezo_ctrl_tanhf; and expm1, piezo_ctrl_expm1f, where
+ * the tape has one) instead of libm's. Parameter-only values the step needs are
+ * computed once by init (piezo_ctrl_precompute_<sfx>, where the tape has any:
+ * codegen/tape.py hoisted_nodes). Part 2 is the
  * API wrapper (codegen/templates/piezo_ctrl.c.in; init's and set_state's rule
  * tables from codegen/c_checks.py). C99, freestanding apart from <math.h>; no
  * mutable globals. Build with -ffp-contract=off (gcc contracts a*b+c into an

@@ -1,0 +1,99 @@
+"""codegen/tape.py: which parameter-only nodes the step reads precomputed, and that the
+hoisted firmware computes the very same values as the un-hoisted one, bit for bit
+(same operations on the same operands in the same precision: the float32 error
+analysis of the tape, codegen/f32_bound.py and tests/test_sil.py, is unchanged)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import casadi as ca
+import numpy as np
+import pytest
+
+import piezoctl
+from piezoctl.codegen import generate as g
+from piezoctl.codegen import host, loader, tape
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _fn():
+    x, m, r, p = (ca.SX.sym(n, k) for n, k in (("x", 2), ("m", 1), ("r", 1), ("p", 4)))
+    e = ca.exp(-p[0] * p[1])              # costly, parameters only: hoisted (its whole cone)
+    c = p[2] * p[3]                       # cheap, parameters only: stays in the step
+    q = p[2] / p[3]                       # costly, read only by a comparison: hoisted
+    y0 = x[0] * e + c * x[1] + ca.if_else(q < x[1], 1.0, 2.0) * m
+    y1 = ca.sqrt(p[1]) + 0 * r           # a parameter-only output: computed in the step
+    return ca.Function("f", [x, m, r, p], [ca.vertcat(y0, x[1] * ca.tanh(p[0] - p[1])), y1])
+
+
+def test_hoisted_nodes_rule():
+    f = _fn()
+    nodes, outs = tape._prepared(f)
+    ops = [nodes[k][0] for k in tape.hoisted_nodes(nodes, outs)]
+    assert sorted(ops) == sorted([ca.OP_EXP, ca.OP_DIV, ca.OP_TANH])
+    body = tape.tape_c_body(f, hoist=True)
+    assert "exp(" not in body and "tanh(" not in body and "/" not in body
+    assert "sqrt(" in body  # the output's own non-finite check stays with the step
+    assert body.count("arg[4][") == 3 and "arg[3][2]*arg[3][3]" in body.replace("(", "").replace(")", "")
+    pre, n = tape.precompute_c(f, "pre")
+    assert n == 3 and "exp(" in pre and "tanh(" in pre and "c[2]=" in pre and "arg[" not in pre
+
+
+def _gen(tmp, cfg, hoist):
+    out = tmp / ("hoisted" if hoist else "inline")
+    g.write_tree(out, g.render(cfg, hoist=hoist))
+    return out
+
+
+def _kernel(lib, x, meas, ref, p):
+    try:
+        return tuple(np.atleast_1d(np.asarray(o)).view(np.uint8).tobytes() for o in lib.kernel(x, meas, ref, p))
+    except loader.LoaderError as e:  # a non-finite result: the same in both builds
+        return str(e)
+
+
+@pytest.mark.parametrize("name", ["paper-20khz", "actuator-150V-10khz"])
+def test_hoisted_firmware_is_bit_identical(name, tmp_path):
+    if not host.have(host.CC):
+        pytest.skip(f"{host.CC} not on PATH (Debian package: gcc)")
+    cfg = piezoctl.load_config(REPO / "configs" / f"{name}.toml")
+    M = piezoctl.build_model(cfg)
+    dirs = {h: _gen(tmp_path, cfg, h) for h in (True, False)}
+    assert "piezo_ctrl_precompute_f32(S->p, S->c)" in (dirs[True] / "c" / "piezo_ctrl_f32.c").read_text()
+    assert "precompute" not in (dirs[False] / "c" / "piezo_ctrl_f32.c").read_text().replace(
+        "piezo_ctrl_precompute_<sfx>", "")
+    rng = np.random.default_rng(7)
+    x0, p0 = M.x0("x_ctrl"), M.p_ctrl
+    for prec in ("float", "double"):
+        libs = {h: loader.open_host(d, prec) for h, d in dirs.items()}
+        assert libs[True][0].nc > 0 and libs[False][0].nc == 0
+        # raw kernel: random states, inputs and parameters (the parameters enter the hoisted values)
+        for _ in range(300):
+            x = x0 * (1 + 0.5 * rng.standard_normal(x0.size)) + 1e-3 * rng.standard_normal(x0.size)
+            meas, ref = rng.standard_normal(2) * [10.0, 1e3], rng.standard_normal(3) * [10.0, 1e2, 1e4]
+            p = p0 * np.exp(0.3 * rng.standard_normal(p0.size))
+            a, b = (_kernel(libs[h][0], x, meas, ref, p) for h in (True, False))
+            assert a == b
+        # the API: init computes the values once, every step reads them; 2000 steps in lockstep
+        A, B = libs[True][1](), libs[False][1]()
+        P = libs[True][0].params(p0, x0)
+        assert A.init(P) == 0 and B.init(libs[False][0].params(p0, x0)) == 0
+        Ts = cfg["target"]["sample_period"]
+        for k in range(2000):
+            t = k * Ts
+            ref = [np.sin(2 * np.pi * t), 2 * np.pi * np.cos(2 * np.pi * t), 0.0]
+            meas = [A.state()[0] + 1e-3 * rng.standard_normal(), rng.standard_normal()]
+            (ra, oa), (rb, ob) = A.step(meas, ref), B.step(meas, ref)
+            assert ra == rb and bytes(oa) == bytes(ob)
+            assert A.state().tobytes() == B.state().tobytes()
+
+
+def test_paper_formulation_has_nothing_to_hoist():
+    """The embedded default's parameter-only nodes are multiplies: nothing is precomputed,
+    the firmware has no precompute function and no c array."""
+    cfg = piezoctl.load_config()
+    kf = g.kernel_function(piezoctl.build_model(cfg), "controller_step", "k")
+    assert tape.hoisted_count(kf) == 0
+    files = g.render(cfg)
+    assert b"arg[4]" not in files["c/piezo_ctrl_f32.c"] and b" c[" not in files["c/piezo_ctrl.h"]
