@@ -187,7 +187,7 @@ def _ctrl_c(M, cfg, prec: str, kernel_src: str, ws: dict) -> str:
     return _tmpl("piezo_ctrl.c.in").substitute(
         STAMP=stamp(cfg), SFX=sfx, SFXU=sfx.upper(), REAL=real, KERNEL=kernel_src,
         MATH=_math(kernel_src) if prec == "float" else "",
-        KNAME=f"{CTRL_KERNEL}_{sfx}", KSZ_ARG=ws["sz_arg"], KSZ_RES=ws["sz_res"], KSZ_IW=ws["sz_iw"],
+        KNAME=f"{CTRL_KERNEL}_{sfx}", ZERO=_c_lit(0.0, lit), KSZ_ARG=ws["sz_arg"], KSZ_RES=ws["sz_res"], KSZ_IW=ws["sz_iw"],
         KSZ_W=ws["sz_w"], NINIT=sum(n for _, n in _init_fields(M)), HALF=_c_lit(0.5, lit),
         CHECK_PARAMS=c_checks.init_check_function(M, cfg, _init_fields(M), real, sfx, lit),
         CHECK_STATE=c_checks.state_check_function(M, _init_fields(M), real, sfx),

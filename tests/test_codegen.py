@@ -359,6 +359,31 @@ def test_generated_tanhf_error_bound_exhaustive(tanh_exe):
 
 
 @pytest.mark.parametrize("prec", ["float", "double"])
+def test_step_rejects_exactly_the_nonfinite_inputs(tree, prec):
+    """The step tests its five inputs at once (the sum of x*0): NaN, +Inf or -Inf in any one
+    position is rejected with the instance byte for byte unchanged; the extreme finite values
+    (+-max, +-0, the smallest subnormal) in every position pass that test."""
+    need(host.CC)
+    lib, new = loader.open_host(tree, prec)
+    M = piezoctl.build_model(piezoctl.load_config())
+    S = new()
+    assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == lib.status["PIEZO_CTRL_OK"]
+    bad_input = lib.status["PIEZO_CTRL_ERR_NONFINITE_INPUT"]
+    info = np.finfo(lib.np)
+    for pos in range(5):
+        for v in (np.nan, np.inf, -np.inf):
+            x = np.zeros(5)
+            x[pos] = v
+            before = S.raw()
+            assert S.step(x[:2], x[2:])[0] == bad_input and S.raw() == before
+        for v in (info.max, -info.max, 0.0, -0.0, info.smallest_subnormal):
+            x = np.full(5, 1e-3)
+            x[pos] = v
+            assert S.step(x[:2], x[2:])[0] != bad_input
+            assert S.reset() == lib.status["PIEZO_CTRL_OK"]
+
+
+@pytest.mark.parametrize("prec", ["float", "double"])
 def test_reset_and_set_state_buffers(tree, prec):
     """reset selects the initial state (no copy; steps never write it), set_state loads
     through the scratch buffer (all-or-nothing), both across many steps."""

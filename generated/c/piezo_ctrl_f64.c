@@ -1242,12 +1242,14 @@ int piezo_ctrl_step_f64(piezo_ctrl_instance_f64 *S, const double meas[PIEZO_CTRL
                        const double ref[PIEZO_CTRL_NREF], piezo_ctrl_out_f64 *out)
 {
     int nxt;
+    double z;
     if (S == 0 || meas == 0 || ref == 0 || out == 0) return PIEZO_CTRL_ERR_NULL;
     if (!piezo_ctrl_ready_f64(S)) return PIEZO_CTRL_ERR_NOT_INITIALISED;
-    /* reject before writing anything: the instance stays byte-for-byte unchanged */
-    if (!(isfinite(meas[0]) && isfinite(meas[1]) && isfinite(ref[0]) && isfinite(ref[1])
-          && isfinite(ref[2])))
-        return PIEZO_CTRL_ERR_NONFINITE_INPUT;
+    /* reject before writing anything: the instance stays byte-for-byte unchanged. x*0 is +-0
+     * for a finite x and NaN for +-Inf or NaN, so z is +-0 if every input is finite and NaN
+     * otherwise: one compare instead of five isfinite tests */
+    z = meas[0] * 0.0 + meas[1] * 0.0 + ref[0] * 0.0 + ref[1] * 0.0 + ref[2] * 0.0;
+    if (!(z <= 0.0)) return PIEZO_CTRL_ERR_NONFINITE_INPUT;
     nxt = S->cur == 0 ? 1 : 0;
     S->arg[0] = S->x[S->cur];
     S->arg[1] = meas;
