@@ -19,6 +19,12 @@ Among the stable points near it, search_lambda_p takes the one with the largest
 proportional gain k_pd*lambda_p: for a slow compensation error d_tau, (22) gives
 r_p ~ d_tau/(k_pd + b/(kc)), hence e_p ~ d_tau/(k_pd*lambda_p), so that product
 sets the tracking error the loop can reach at the rate.
+
+For controller.formulation = "sampled" (tune_sampled) the margins on every frozen set are the
+objectives; with observer.kind = "plant-model" a second stage (tune_plant_model) chooses K_o and
+k_b with that observer in the loop, under the same margins, by the firmware loop's tracking
+against the sampled baseline on two references (docs/verification.md says why that objective
+does not tune to the reference).
 """
 from __future__ import annotations
 
@@ -213,7 +219,9 @@ def tune_sampled(cfg, sample_rate):
     every frozen set and its stability at TS_HEADROOM x Ts; of the candidates meeting
     target.min_gain_margin / min_phase_margin_deg and the headroom, the largest lambda_p
     (the integral gain of the loop), then the largest k_pd, then the slower estimator
-    (OMEGA_V_TS). Then the full analysis at every operating point."""
+    (OMEGA_V_TS). With observer.kind = "plant-model", the observer's K_o and k_b are then chosen
+    with that observer in the loop (tune_plant_model). Then the full analysis at every
+    operating point."""
     from . import sampled
     Ts = 1.0 / sample_rate
     k0, l0 = sampled_centre(cfg, Ts)
@@ -243,10 +251,13 @@ def tune_sampled(cfg, sample_rate):
             f"and theta_1 = {b['theta_p_max'][0]:g} makes that lambda_p a derivative gain the rate does not allow "
             "(a tighter theta_p box closes it)"])
         return out, report
+    if best["observer"]["kind"] == "plant-model":
+        best, report["observer_search"] = tune_plant_model(best)
     s = sampled.sampled_analysis(best)
     fails = sampled.margin_verdict(best, s)["failures"]
     report.update(gains={k: best["gains"][k] for k in ("k_pd", "lambda_p", "k_b")},
                   velocity_bandwidth=best["controller"]["velocity_bandwidth"],
+                  observer=dict(best["observer"]),
                   sampled=dict(Ts=Ts, rho=s["configured_rho"], max_stable_Ts=s["max_stable_Ts"],
                                margins_worst=s["margins_worst"]), solver_success=True,
                   conditions=gains.check_gains(best)["conditions"])
@@ -255,6 +266,98 @@ def tune_sampled(cfg, sample_rate):
         return best, report
     report["ok"] = True
     return best, report
+
+
+# ------------------------------------------------------- the plant-model observer in the loop
+#: K_o (observer.bandwidth) searched as these multiples of the configured one, and k_b among
+#: these values: the two gains of the loop tau_pd -> v -> tau_pr -> tau_hat that the paper
+#: observer's search (K_B_SAMPLED) leaves alone
+K_O_FACTORS, K_B_PLANT_MODEL = (0.5, 1.0, 2.0), (1.0, 10.0)
+#: the second reference of the tracking objective: the config's amplitude at this multiple of
+#: its frequency, over the same number of periods. The objective is the worse of the two
+#: ratios, so no choice rests on one trajectory's samples (docs/verification.md)
+HELD_OUT_FREQUENCY = 2.0
+
+
+def tracking_references(cfg):
+    """[(label, cfg)]: the config's reference over its duration, and the held-out one
+    (HELD_OUT_FREQUENCY x the frequency, the same number of periods)."""
+    held = copy_config(cfg)
+    held["reference"]["frequency_hz"] = cfg["reference"]["frequency_hz"] * HELD_OUT_FREQUENCY
+    held["simulation"]["duration"] = cfg["simulation"]["duration"] / HELD_OUT_FREQUENCY
+    return [("config", cfg), (f"{HELD_OUT_FREQUENCY:g} x frequency", held)]
+
+
+def _last_period(cfg, compensated):
+    """periods[-1] of the sampled firmware loop (compensated) or the sampled baseline, the
+    window, sensor and every-sample maxima of `piezoctl run`; None when it diverged. The
+    baseline's carries `stable`: its frozen loops at its own states (verify.baseline_margins),
+    without which a comparison against it is void."""
+    import piezoctl
+    from piezoctl import sim
+    from . import baseline_margins
+    M = piezoctl.build_model(cfg)
+    res = sim.simulate(cfg, loop="sampled", compensated=compensated, progress=None, model=M)
+    m = sim.metrics(res)
+    if m["diverged"] or not m["periods"]:
+        return None
+    out = dict(m["periods"][-1])
+    if not compensated:
+        out["stable"] = baseline_margins.margins(M, res)["stable"]
+    return out
+
+
+def baseline_periods(cand):
+    """The sampled baseline's periods[-1] on each tracking reference. The baseline (v = tau_pd/a)
+    has no observer or compensator, so one run per reference serves every (K_o, k_b)."""
+    return [_last_period(c, False) for _, c in tracking_references(cand)]
+
+
+def tracking_objective(cand, base):
+    """(worst RMS ratio, worst max ratio, rows): compensated / sampled baseline over periods[-1],
+    like for like (the same loop, gains, Ts, sensor and window), on each tracking reference;
+    *base* from baseline_periods. inf where a run diverged or the baseline has no error."""
+    rows = []
+    for (label, c), b in zip(tracking_references(cand), base):
+        p = _last_period(c, True)
+        ok = p is not None and b is not None and b["rms_e"] and b["max_abs_e"]
+        rows.append(dict(reference=label, rms_e=p and p["rms_e"], max_abs_e=p and p["max_abs_e"],
+                         baseline_rms_e=b and b["rms_e"], baseline_max_abs_e=b and b["max_abs_e"],
+                         rms_ratio=p["rms_e"] / b["rms_e"] if ok else math.inf,
+                         max_ratio=p["max_abs_e"] / b["max_abs_e"] if ok else math.inf))
+    return max(r["rms_ratio"] for r in rows), max(r["max_ratio"] for r in rows), rows
+
+
+def tune_plant_model(cfg):
+    """(cfg, trace): K_o in K_O_FACTORS x the configured one and k_b in K_B_PLANT_MODEL, with the
+    plant-model observer in the loop. Each candidate must meet the same sampled-data margins and
+    2 x Ts headroom as the first stage (_sampled_score); of those, the smallest worst RMS ratio
+    compensated / baseline (tracking_objective) whose max |e_p| is no worse than the baseline's on
+    every reference, else the smallest worst RMS ratio. The candidate at the configured K_o and
+    the first stage's k_b is always scored, so a choice never loses margin or tracking to it.
+    When the baseline diverges or is not a stable loop on a reference, the comparison is void
+    and cfg is returned unchanged."""
+    base = baseline_periods(cfg)
+    if not all(b and b["stable"] for b in base):
+        # a baseline that diverges or is not a stable loop voids the comparison: no tracking choice
+        return cfg, [dict(void="the sampled baseline is not a stable loop on every tracking reference",
+                          baseline=base)]
+    trace, best, best_key = [], cfg, None
+    for f, k_b in itertools.product(K_O_FACTORS, K_B_PLANT_MODEL):
+        cand = copy_config(cfg)
+        cand["observer"]["bandwidth"] = _down(cfg["observer"]["bandwidth"] * f)
+        cand["gains"]["k_b"] = k_b
+        ok, m, rho2 = _sampled_score(cand)
+        row = dict(K_o=cand["observer"]["bandwidth"], k_b=k_b, gain_margin=m["gain_margin"],
+                   phase_margin_deg=m["phase_margin_deg"], rho_headroom=rho2, margins_ok=ok)
+        if ok:
+            rms, mx, refs = tracking_objective(cand, base)
+            row.update(rms_ratio=rms, max_ratio=mx, references=refs)
+            key = (mx > 1.0, rms)
+            if best_key is None or key < best_key:
+                best, best_key = cand, key
+        trace.append(row)
+    return best, trace
 
 
 def tune(cfg, sample_rate=None, margin=MARGIN):
