@@ -101,7 +101,7 @@ SCHEMA: dict[str, dict[str, object]] = {
         "y_dot_source": ("str", ("measured", "differenced")), "seed": I, "offset_y": F,
     },
     "campaign": {
-        "sampler": ("str", ("sobol", "lhs")), "periods": I,
+        "sampler": ("str", ("sobol", "lhs")), "periods": I, "substeps": I,
         "m": F, "b": F, "k": F, "c": F, "hysteresis": F,
         "share_duhem": F, "share_bouc_wen": F, "share_prandtl_ishlinskii": F,
         "noise_y": F, "noise_y_dot": F, "quant_y": F, "quant_y_dot": F, "jitter": F,

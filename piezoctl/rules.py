@@ -210,6 +210,8 @@ RULES: dict[str, Rule] = {r.key: r for r in [
     Rule("campaign.sampler", "str", choices=("sobol", "lhs")),
     Rule("campaign.periods", "int", "[]", 2, 1000, why="reference periods per case; the last is judged, "
          "so at least one follows the first"),
+    Rule("campaign.substeps", "int", "[]", 1, 100, why="plant RK4 substeps per sample in the campaign's plant "
+         "step (unrolled, as simulation.substeps)"),
     *[_f(f"campaign.{p}", "[)", 0.0, 1.0, why=f"relative half-width of plant.{p}") for p in "mbkc"],
     _f("campaign.hysteresis", "[)", 0.0, 1.0, why="relative half-width of each hysteresis parameter"),
     *[_f(f"campaign.share_{m}", "[]", 0.0, 1.0, why="share of the cases with this plant hysteresis")

@@ -114,6 +114,7 @@ def test_campaign_table_and_summary(first):
     for k in ("cases", "passed", "failed", "workers", "samples_per_core_second"):
         assert k in s, k
     assert s["cases"] == 6 and s["passed"] + s["failed"] == 6 and s["workers"] == 2
+    assert s["plant_substeps"] == 1  # configs/mcu-20khz.toml's campaign.substeps
     assert s["passed"] == sum(r["passed"] for r in rows)
     assert s["samples_per_core_second"] > 0
     assert s["samples"] == sum(r["steps"] for r in rows)
@@ -302,15 +303,34 @@ def test_the_directional_plant_step_runs_the_select_value_for_value(first, cfg, 
     (build._directional_plant_files); the generated piezo_plant_f64.c and the symbolic
     plant_step emitted whole (the path of the other hysteresis models) compute both
     sweeps and select. Every sample moves v one way or the other: the table rows agree
-    value for value."""
+    value for value (the generated file at simulation.substeps, the emitted step at the
+    campaign's, the table's)."""
     from piezoctl.campaign import build
 
     p = engine.plan(cfg, 2, 3, first[0], model=model)
     assert "campaign_plant_up.c" in p.builds["piezo"][0].sources
-    spec, params = build.spec_for(cfg, model, "piezo", model, duhem_plant=plant)
+    n = cfg["simulation"]["substeps"] if plant == "generated" else cfg["campaign"]["substeps"]
+    spec, params = build.spec_for(cfg, model, "piezo", model, duhem_plant=plant, substeps=n)
     assert spec.key != p.builds["piezo"][0].key and "campaign_plant_up.c" not in spec.sources
+    ref = build.spec_for(cfg, model, "piezo", model, substeps=n) if plant == "generated" else p.builds["piezo"]
     for i in (0, 1):
-        assert native.run_case(spec, params, p.rows[i], p.criteria) == p.done[i]
+        want = native.run_case(*ref, p.rows[i], p.criteria) if plant == "generated" else p.done[i]
+        assert native.run_case(spec, params, p.rows[i], p.criteria) == want
+
+
+def test_the_table_at_campaign_substeps_keeps_the_verdicts_of_the_simulators_count(first, cfg, model):
+    """The module's cases with the plant at simulation.substeps: the same verdicts, and the
+    table's integration count (campaign.substeps) is the one the library was built with."""
+    from piezoctl.campaign import build
+
+    n, n_sim = cfg["campaign"]["substeps"], cfg["simulation"]["substeps"]
+    assert n < n_sim  # configs/mcu-20khz.toml integrates the campaign's plant more coarsely
+    p = engine.plan(cfg, 6, 3, first[0], model=model)
+    assert p.builds["piezo"][0].key == build.spec_for(cfg, model, "piezo", model, substeps=n)[0].key
+    fine = build.spec_for(cfg, model, "piezo", model, substeps=n_sim)
+    for r in p.rows:
+        other = native.run_case(*fine, r, p.criteria)
+        assert other["passed"] == p.done[r["id"]]["passed"] and other["steps"] == p.done[r["id"]]["steps"]
 
 
 def _plant_step_of(spec, symbol="campaign_plant_step"):
@@ -338,7 +358,8 @@ def test_the_directional_plant_step_is_the_select_bit_for_bit(cfg, model):
     CasADi's evaluation of the symbolic select within a few ulps."""
     from piezoctl.campaign import build
 
-    steps = {k: _plant_step_of(build.spec_for(cfg, model, "piezo", model, duhem_plant=k)[0],
+    n = cfg["simulation"]["substeps"]  # the generated file's, and the model's plant_step's
+    steps = {k: _plant_step_of(build.spec_for(cfg, model, "piezo", model, duhem_plant=k, substeps=n)[0],
                                "piezo_plant_step_f64" if k == "generated" else "campaign_plant_step")
              for k in build.DUHEM_PLANTS}
     ref = model.functions["plant_step"]
@@ -363,9 +384,9 @@ def test_the_directional_plant_step_is_the_select_bit_for_bit(cfg, model):
 def test_the_driver_runs_the_simulators_sampled_loop(tmp_path, plant):
     """Firmware step in double precision, no sensor model, no jitter, the box's centre: the
     driver's y at every sample is the simulator's sampled loop (piezoctl.sim, the symbolic
-    controller_step and plant_step) within the SIL stage's float64 lockstep bound 1e-9;
-    for the config's Duhem plant (the directional plant step) and a Prandtl-Ishlinskii
-    plant (its emitted plant step)."""
+    controller_step and plant_step, at the campaign's plant substeps) within the SIL stage's
+    float64 lockstep bound 1e-9; for the config's Duhem plant (the directional plant step)
+    and a Prandtl-Ishlinskii plant (its emitted plant step)."""
     from piezoctl import sim
 
     if plant != "piezo" and not _builds_with(plant):
@@ -377,6 +398,7 @@ def test_the_driver_runs_the_simulators_sampled_loop(tmp_path, plant):
     for k in ("m", "b", "k", "c", "hysteresis", *draws.SENSOR, "jitter", "amplitude", "frequency"):
         cfg["campaign"][k] = 0.0
     cfg["campaign"].update(share_duhem=1.0, share_bouc_wen=0.0)
+    cfg["simulation"]["substeps"] = cfg["campaign"]["substeps"]
     cfg = piezoctl.config.validate(cfg)
     M = piezoctl.build_model(cfg)
     p = engine.plan(cfg, 1, 0, tmp_path, model=M)
@@ -388,6 +410,46 @@ def test_the_driver_runs_the_simulators_sampled_loop(tmp_path, plant):
     y = r.x[: len(tr), 0]
     assert np.max(np.abs(tr[:, 1] - y)) <= 1e-9
     assert np.max(np.abs(y)) > 0.5 * cfg["reference"]["amplitude"]  # the loop moved
+
+
+def _coarse_configs():
+    """The shipped configs whose campaign integrates the plant with another substep count than
+    the simulator (mcu-20khz in the default suite, the others slow)."""
+    out = []
+    for path in sorted((ROOT / "configs").glob("*.toml")):
+        c = piezoctl.load_config(path)
+        if c["campaign"]["substeps"] != c["simulation"]["substeps"]:
+            out.append(pytest.param(path.name, marks=() if path == MCU else pytest.mark.slow))
+    return out
+
+
+@pytest.mark.parametrize("name", _coarse_configs())
+def test_the_campaign_plant_substeps_meet_the_integration_tolerance(name, tmp_path):
+    """Each plant model the config's campaign draws, alone at the box's fastest, least damped
+    corner, under a case's commands, at campaign.substeps against the fine reference
+    (accuracy.FINE_SUBSTEPS): max |dy| / A within the tolerance (1e-3 of the tightest pass
+    criterion); and the error falls as RK4's n^-4 (doubling n divides it by 16 within a
+    factor 2), so the reference has converged."""
+    from piezoctl.campaign import accuracy
+
+    shipped = piezoctl.load_config(ROOT / "configs" / name)
+    n = shipped["campaign"]["substeps"]
+    models = [m for key, m in draws.SHARES if shipped["campaign"][key] > 0]
+    assert models
+    for m in models:
+        cfg = copy.deepcopy(shipped)
+        cfg["campaign"].update({key: float(k == m) for key, k in draws.SHARES})
+        cfg = piezoctl.config.validate(cfg)
+        M = piezoctl.build_model(cfg)
+        p = engine.plan(cfg, 1, 0, tmp_path / m, model=M)
+        model = p.rows[0]["model"]
+        e = accuracy.integration_error(cfg, M, p, samples=10_000, model=model)
+        assert e["substeps"] == n and e["corner"]["k"] > cfg["plant"]["k"] and e["corner"]["m"] < cfg["plant"]["m"]
+        assert e["error"] <= e["tolerance"] == 1e-3 * min(cfg["campaign"]["pass_rms_fraction"],
+                                                          cfg["campaign"]["pass_max_fraction"]), (model, e)
+        lo = n if 2 * n < accuracy.FINE_SUBSTEPS else n // 2  # a pair of counts below the reference's
+        e1, e2 = (accuracy.integration_error(cfg, M, p, samples=10_000, substeps=s, model=model) for s in (lo, 2 * lo))
+        assert 8 <= e1["error"] / e2["error"] <= 32, (model, e1, e2)
 
 
 def _builds_with(model):

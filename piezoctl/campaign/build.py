@@ -12,7 +12,9 @@ shared library per (config structure, plant model), cached by a hash of its sour
   every RK4 stage and then selects; the chosen kernel gives the same values (the
   docstring says why) at about a third of the instructions (docs/performance.md).
   Another hysteresis model is emitted here from its symbolic plant step the same way the
-  generator emits the Duhem one.
+  generator emits the Duhem one. Both integrate y, y' by RK4 at ``campaign.substeps``
+  per sample (the simulator: ``simulation.substeps``); the integration error of that
+  count against a fine reference is bounded in piezoctl/campaign/accuracy.py.
 * ``campaign_io`` is the symbolic reference block and the simulator's sensor model
   (``piezoctl.sim.sampled._measure``) with the sensor's noise and quantization as
   run-time inputs, emitted the same way.
@@ -138,15 +140,11 @@ def params_bytes(abi, M, precision) -> bytes:
     return bytes(P)
 
 
-def _emitted_plant_files(Mp):
-    """campaign_plant.c/.h: the plant step of model *Mp* (its plant_step, CSE'd), emitted as
-    the generator emits the Duhem one, for a plant hysteresis that has no generated file."""
-    import casadi as ca
-
-    f = Mp.functions["plant_step"]
-    xs = f.sx_in()
-    fun = ca.Function("campaign_plant_kernel", xs, ca.cse(f.call(xs)))
-    body, ws = _emit(fun)
+def _emitted_plant_files(Mp, substeps):
+    """campaign_plant.c/.h: the plant step of model *Mp* (its plant_step at *substeps*, CSE'd),
+    emitted as the generator emits the Duhem one, for a plant hysteresis that has no
+    generated file."""
+    body, ws = _emit(plant_function(Mp, "campaign_plant_kernel", substeps))
     nx = Mp.layouts["x_plant"].size
     h = ("#ifndef CAMPAIGN_PLANT_H\n#define CAMPAIGN_PLANT_H\n#define casadi_int int\n"
          f"#define CAMPAIGN_PLANT_NX {nx}\n"
@@ -168,10 +166,10 @@ def _emitted_plant_files(Mp):
     return {"campaign_plant.c": c, "campaign_plant.h": h}
 
 
-def _plant_function(M, name, direction=None, regions=None):
-    """The symbolic plant step of model *M* (closed_loop.plant_step at its substeps), CSE'd;
-    *direction* +1 / -1 builds the sweep of that direction of travel only, *regions* the
-    Duhem regions of hysteresis.REGIONS the ramp lies in."""
+def plant_function(M, name, substeps, direction=None, regions=None):
+    """The symbolic plant step of model *M* (closed_loop.plant_step, RK4 at *substeps* per
+    sample), CSE'd; *direction* +1 / -1 builds the sweep of that direction of travel only,
+    *regions* the Duhem regions of hysteresis.REGIONS the ramp lies in."""
     import casadi as ca
     from piezoctl.symbolic import closed_loop, hysteresis
     from piezoctl.symbolic.model import _dict_vec
@@ -179,7 +177,7 @@ def _plant_function(M, name, direction=None, regions=None):
     LXP, LP = M.layouts["x_plant"], M.layouts["p_plant"]
     (xp, XP), (pp, P) = LXP.sym(), LP.sym()
     v0, v1, Ts = ca.SX.sym("v0"), ca.SX.sym("v1"), ca.SX.sym("Ts")
-    XPn = closed_loop.plant_step(P, XP, v0, v1, Ts, int(M.cfg["simulation"]["substeps"]), direction=direction,
+    XPn = closed_loop.plant_step(P, XP, v0, v1, Ts, int(substeps), direction=direction,
                                  regions=regions or hysteresis.REGIONS)
     return ca.Function(name, [xp, v0, v1, Ts, pp], ca.cse([_dict_vec(LXP, XPn)]),
                        ["x", "v0", "v1", "Ts", "p_plant"], ["x_next"])
@@ -193,7 +191,7 @@ DIRECTIONAL_KERNELS = {"up": (1, None), "down": (-1, None), "band_up": (1, ("ban
 BAND_INNER = "(1.0 - 0x1p-30)"
 
 
-def _directional_plant_files(M):
+def _directional_plant_files(M, substeps):
     """campaign_plant_<kernel>.c: the Duhem plant step, one kernel per direction of travel,
     and per direction for a ramp inside the band (separate files: each emitted kernel
     defines its own symbol prefix); campaign_plant.c: campaign_plant_step choosing one.
@@ -206,7 +204,7 @@ def _directional_plant_files(M):
     out, sz, protos = {}, dict(sz_arg=1, sz_res=1, sz_iw=1, sz_w=1), ""
     for d, (s, regions) in DIRECTIONAL_KERNELS.items():
         name = f"campaign_plant_{d}"
-        body, ws = _emit(_plant_function(M, name, s, regions))
+        body, ws = _emit(plant_function(M, name, substeps, s, regions))
         sz = {k: max(v, ws[k]) for k, v in sz.items()}
         out[f"{name}.c"] = ('#include <math.h>\n\n#include "campaign_plant.h"\n\n#define casadi_real double\n'
                             '#define CASADI_SYMBOL_EXPORT\n\n' + body)
@@ -244,26 +242,33 @@ def _directional_plant_files(M):
 DUHEM_PLANTS = ("directional", "generated", "emitted")
 
 
-def spec_for(cfg, M, model, plant_model=None, render=None, duhem_plant="directional"):
+def spec_for(cfg, M, model, plant_model=None, render=None, duhem_plant="directional", substeps=None):
     """(BuildSpec, params bytes) of the case library for plant hysteresis *model*.
 
-    The Duhem models run the plant step *duhem_plant* (DUHEM_PLANTS); another model's
-    plant step is emitted from *plant_model* (the symbolic model built with it)."""
+    The plant step integrates y, y' by RK4 at *substeps* per sample (default
+    ``campaign.substeps``; docs/campaign.md gives its integration error). The Duhem models
+    run the plant step *duhem_plant* (DUHEM_PLANTS; "generated" is the generated file, at
+    ``simulation.substeps``); another model's plant step is emitted from *plant_model*
+    (the symbolic model built with it)."""
     if duhem_plant not in DUHEM_PLANTS:
         raise ValueError(f"duhem_plant: one of {DUHEM_PLANTS}, got {duhem_plant!r}")
+    n = int(cfg["campaign"]["substeps"] if substeps is None else substeps)
     prec = cfg["target"]["precision"]
     sfx = {"float": "f32", "double": "f64"}[prec]
     files, abi = generated_tree(cfg, render)
     files.update(_io_files(M, cfg["measurement"]["y_dot_source"]))
     plant_srcs = ("campaign_plant.c",)
+    pm = plant_model if plant_model is not None else M
     if model in DUHEM_MODELS and duhem_plant == "generated":
+        if n != int(cfg["simulation"]["substeps"]):
+            raise ValueError(f"duhem_plant 'generated' integrates at simulation.substeps, not {n}")
         files["campaign_plant.h"] = _duhem_plant_header()
         plant_srcs = ("piezo_plant_f64.c",)
     elif model in DUHEM_MODELS and duhem_plant == "directional":
-        files.update(_directional_plant_files(plant_model if plant_model is not None else M))
+        files.update(_directional_plant_files(pm, n))
         plant_srcs = ("campaign_plant.c", *(f"campaign_plant_{d}.c" for d in DIRECTIONAL_KERNELS))
     else:
-        files.update(_emitted_plant_files(plant_model if plant_model is not None else M))
+        files.update(_emitted_plant_files(pm, n))
     files.update(_driver_files())
     srcs = ("driver.c", "campaign_io.c", f"piezo_ctrl_{sfx}.c", *plant_srcs)
     defines = ("-DCAMPAIGN_CTRL_F64",) if prec == "double" else ()

@@ -163,6 +163,7 @@ def build(p, rows, stats):
         samples_per_core_second=spcs, samples_per_cpu_second=cpu_rate,
         samples=sum(int(r["steps"]) for r in rows), runs=runs, seed=p.seed,
         config_hash=p.manifest["config_hash"], sampler=p.spec.sampler, periods=p.spec.periods,
+        plant_substeps=int(p.cfg["campaign"]["substeps"]),
         influence=[dict(parameter=c, spearman_abs=v) for c, v in infl],
         worst=worst_cases(rows, cols, crit, p.rerun_dir or p.out))
     doc["verdict"] = "pass" if doc["pass_rate"] >= p.spec.min_pass_rate else "fail"
