@@ -4,6 +4,7 @@ hoisted firmware computes the very same values as the un-hoisted one, bit for bi
 analysis of the tape, codegen/f32_bound.py and tests/test_sil.py, is unchanged)."""
 from __future__ import annotations
 
+import ctypes
 from pathlib import Path
 
 import casadi as ca
@@ -53,6 +54,16 @@ def _kernel(lib, x, meas, ref, p):
         return str(e)
 
 
+def _raw(lib, ins, c):
+    """The raw kernel with the given precomputed values (bytes of every output)."""
+    P = ctypes.POINTER(lib.ct)
+    outs = [np.zeros(n, dtype=lib.np) for n in (lib.nx, 1, 1, 1)]
+    argv = (P * 5)(*[a for _, a in ins], c.ctypes.data_as(P))
+    resv = (P * 4)(*[o.ctypes.data_as(P) for o in outs])
+    assert lib._kernel(argv, resv, (ctypes.c_int * 256)(), (lib.ct * 256)(), 0) == 0
+    return tuple(o.view(np.uint8).tobytes() for o in outs)
+
+
 @pytest.mark.parametrize("name", ["paper-20khz", "actuator-150V-10khz"])
 def test_hoisted_firmware_is_bit_identical(name, tmp_path):
     if not host.have(host.CC):
@@ -65,16 +76,33 @@ def test_hoisted_firmware_is_bit_identical(name, tmp_path):
         "piezo_ctrl_precompute_<sfx>", "")
     rng = np.random.default_rng(7)
     x0, p0 = M.x0("x_ctrl"), M.p_ctrl
+    primed = M.layouts["x_ctrl"].index("primed")
     for prec in ("float", "double"):
         libs = {h: loader.open_host(d, prec) for h, d in dirs.items()}
         assert libs[True][0].nc > 0 and libs[False][0].nc == 0
         # raw kernel: random states, inputs and parameters (the parameters enter the hoisted values)
         for _ in range(300):
             x = x0 * (1 + 0.5 * rng.standard_normal(x0.size)) + 1e-3 * rng.standard_normal(x0.size)
+            x[primed] = 1.0  # past the first sample, whose branch is another (the API run covers it)
             meas, ref = rng.standard_normal(2) * [10.0, 1e3], rng.standard_normal(3) * [10.0, 1e2, 1e4]
             p = p0 * np.exp(0.3 * rng.standard_normal(p0.size))
             a, b = (_kernel(libs[h][0], x, meas, ref, p) for h in (True, False))
             assert a == b
+        # negative control: every precomputed value is read (doubled, each moves an output),
+        # and one ulp off moves one too: the comparison above sees them
+        lib = libs[True][0]
+        ins = [lib.arr(a) for a in (x, meas, ref, p)]  # the last random vector
+        c = np.zeros(lib.nc, dtype=lib.np)
+        lib._precompute(ins[3][1], c.ctypes.data_as(ctypes.POINTER(lib.ct)))
+        moved, ulp = [], []
+        for i in range(lib.nc):
+            cn = c.copy()
+            cn[i] = cn[i] * lib.np(2)
+            moved.append(_raw(lib, ins, cn) != _raw(lib, ins, c))
+            cn[i] = np.nextafter(c[i], lib.np(np.inf))
+            ulp.append(_raw(lib, ins, cn) != _raw(lib, ins, c))
+        assert all(moved) and any(ulp), (moved, ulp)
+        assert _raw(lib, ins, c) == _kernel(libs[False][0], x, meas, ref, p)
         # the API: init computes the values once, every step reads them; 2000 steps in lockstep
         A, B = libs[True][1](), libs[False][1]()
         P = libs[True][0].params(p0, x0)
