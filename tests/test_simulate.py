@@ -239,6 +239,21 @@ def test_measurement_model_changes_the_sensor_only(cfg, model):
     assert np.all(np.isfinite(b.x)) and not np.array_equal(a.x, b.x)
 
 
+def test_noise_realization_does_not_depend_on_decimate(cfg, model):
+    """Sample k's sensor noise is the same whatever the output decimation: two runs with
+    one seed and different decimate reach the same final state, bit for bit (the noise
+    is drawn sample-major; drawn per block as two rows it changed with decimate)."""
+    mm = sim.Measurement(noise_y=1e-3, noise_y_dot=1e-2, seed=3)
+    T = 600 * cfg["target"]["sample_period"]
+    runs = [sim.simulate(cfg, loop="sampled", duration=T, model=model, progress=None, decimate=d,
+                         compile_c=False, measurement=mm) for d in (2, 50)]
+    assert runs[0].t[-1] == runs[1].t[-1]
+    np.testing.assert_array_equal(runs[0].x[-1], runs[1].x[-1])
+    clean = sim.simulate(cfg, loop="sampled", duration=T, model=model, progress=None, decimate=50,
+                         compile_c=False)
+    assert not np.array_equal(clean.x[-1], runs[1].x[-1])
+
+
 def test_compensator_does_not_beat_baseline_period2(paper_20s):
     """Paper claim (Figs. 1-2: the compensator improves tracking) FAILS in this reading:
     pinned relation RMS(comp)/RMS(base) > 1 over the period 10-20 s (docs/reproduction.md)."""

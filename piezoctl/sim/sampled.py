@@ -119,7 +119,8 @@ def _run_sampled(M, step, Ts, duration, progress, decimate, block, mm, compensat
         m = min(block, n_out - done)
         if m not in outers:
             outers[m] = inner.mapaccum("outer", m)
-        W = rng.standard_normal((2, dec * m)) if mm else np.zeros((2, dec * m))
+        # drawn sample-major, so sample k's noise is the same for every decimate and block size
+        W = rng.standard_normal((dec * m, 2)).T if mm else np.zeros((2, dec * m))
         Zc = np.array(outers[m](z, W)).T
         Xc = Zc[:, 1:1 + nx]
         tc = Zc[:, 0] * Ts
