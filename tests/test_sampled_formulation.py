@@ -183,3 +183,48 @@ def test_points_with_a_clipped_command_are_counted_not_linearized():
     sat = [r for r in rows if r["saturated"]]
     assert sat and max(r["rho"] for r in sat) >= 1.0 - 1e-15
     assert rho == max(r["rho"] for r in rows if not r["saturated"]) and rho < 1
+
+
+#: the quantities in units of tau: each is s times the identified config's in the sampled
+#: actuator configs (docs/equations.md, "The unit of tau"); c is s times smaller
+_TAU_UNIT_KEYS = (("hysteresis", "a"), ("hysteresis", "b_bar"), ("bounds", "a_min"), ("bounds", "a_max"),
+                  ("bounds", "K_a_hat_min"), ("bounds", "K_a_hat_max"), ("initial", "tau_pr"))
+
+
+@pytest.mark.parametrize("name", ["actuator-150V-10khz", "actuator-150V-20khz"])
+def test_actuator_configs_are_the_identified_plant_in_their_unit_of_tau(name):
+    """The sampled actuator configs re-express configs/actuator-150V.toml with tau in a unit s
+    times smaller: every tau-unit quantity is s times the identified one, c is s times smaller,
+    the volt- and um-unit keys and mu_hat's box are the same, and the plant step moves y as the
+    identified plant's does under the same commands (one reversal in each direction)."""
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1] / "configs"
+    ident, cfg = load_config(str(root / "actuator-150V.toml")), load_config(str(root / f"{name}.toml"))
+    s = ident["plant"]["c"] / cfg["plant"]["c"]
+    assert s > 1
+    for sec, key in _TAU_UNIT_KEYS:
+        assert cfg[sec][key] == pytest.approx(s * ident[sec][key], rel=1e-14), (sec, key)
+    for sec in ("bounds",):
+        for key in ("theta_p_min", "theta_p_max"):
+            assert np.allclose(cfg[sec][key], s * np.array(ident[sec][key]), rtol=1e-14, atol=0), key
+    assert np.allclose(cfg["initial"]["theta_p_hat"], s * np.array(ident["initial"]["theta_p_hat"]), rtol=1e-14)
+    for sec, key in (("plant", "m"), ("plant", "b"), ("plant", "k"), ("hysteresis", "alpha"),
+                     ("hysteresis", "v_s"), ("initial", "y"), ("initial", "mu_hat"), ("target", "v_max")):
+        assert cfg[sec][key] == ident[sec][key], (sec, key)
+    assert cfg["bounds"]["a_min"] / cfg["bounds"]["a_max"] == pytest.approx(
+        ident["bounds"]["a_min"] / ident["bounds"]["a_max"], rel=1e-14)
+    Ts = cfg["target"]["sample_period"]
+    runs = []
+    for c in (ident, cfg):
+        M = piezoctl.build_model(c)
+        x, v0, ys = M.x0("x_plant"), 0.0, []
+        for k in range(400):  # up to 90 V, down to -60 V, up again: both reversals
+            v1 = 90.0 * math.sin(2 * math.pi * k / 300) - 0.1 * k
+            x = np.array(M.functions["plant_step"](x, v0, v1, Ts, M.p_plant)).ravel()
+            v0 = v1
+            ys.append(x[0])
+        runs.append(np.array(ys))
+    # the two plants differ by the rounding of s: a few ulp of y per step, contracting in tau
+    tol = 400 * 64 * np.finfo(float).eps * np.abs(runs[0]).max()
+    assert np.abs(runs[0]).max() > 10  # the commands move the stage by tens of um
+    assert np.abs(runs[0] - runs[1]).max() <= tol
