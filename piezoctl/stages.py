@@ -153,6 +153,8 @@ def stage_pil(ctx, n_vectors=1000):
           for name in sorted({n for v in res.replay.flipped_at.values() for n in v})],
         ("closed loop on target: samples", lp.n),
         ("  steps matching the model's one-step map", f"{lp.shadow_passed}/{lp.n}"),
+        *[(f"  answered on a flipped branch: {r.name}", f"{r.flipped} ({r.joint} on a joint flip)")
+          for r in lp.shadow_surfaces if r.flipped],
         ("  max |dy| vs model sampled loop", f"{lp.max_dev_y:.3g} (bound {lp.max_bound_y:.3g})"),
         ("  max |dv| vs model sampled loop", f"{lp.max_dev_v:.3g} (bound {lp.max_bound_v:.3g})")],
         text="qemu-system-arm -M mps2-an386 (Cortex-M4F), generated controller and plant step on the target.")

@@ -67,6 +67,27 @@ def test_f32_bound_flags_comparison_within_its_error():
     assert {float(a[0][0, 0]) for a, _ in B.alt} == {0.0}  # the other branch of the tie
 
 
+def test_joint_flip_of_two_surfaces_is_found_and_nothing_else():
+    """Two comparisons within rounding of their surfaces, taken on the other side together,
+    while a third (another output) stays on the model's side: neither one flip nor the flip
+    of all explains it; the search per group of shared outputs does, and only that."""
+    from piezoctl.codegen.target import surfaces
+
+    x = ca.SX.sym("x", 3)
+    f = ca.Function("f", [x], [ca.vertcat(*[ca.if_else(x[i] * 3.0 >= 0.3, 1.0, 0.0) for i in range(3)])])
+    cones = surfaces.comparison_cones(f)
+    assert sorted(map(tuple, (c.astype(int) for c in cones.values()))) == [(0, 0, 1), (0, 1, 0), (1, 0, 0)]
+    X = np.array([[0.1, 0.1, 0.1]] * 3)   # 0.1*3 vs 0.3: a rounding-level tie in each
+    B = pil.f32_bound(f, [X])
+    assert B.near.all() and np.all(B.values[0] == 1.0)
+    got = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 1.0], [0.0, 0.0, 0.5]])
+    alone_or_all = np.any([pil.within(got, a[0], e[0]) for a, e in B.alt], axis=0)
+    assert alone_or_all.tolist() == [False, True, False]
+    found = surfaces.joint_flips(f, [X], got, np.eye(3), pil.LIBM_ULP)
+    k0, k1 = sorted(cones)[:2]
+    assert found == {0: [k0, k1], 1: [k0]}   # the fewest flips; 0.5 is on no branch
+
+
 def test_replay_vectors_cover_every_edge(setup):
     vec = pil.replay_vectors(setup, N_REPLAY)
     assert len(vec.x) == N_REPLAY
@@ -156,10 +177,12 @@ def test_replay_agrees_with_model(setup, replay):
     assert transfer and all(r.consequential == 0 for r in transfer if r.name.endswith("(W_hat)"))
 
 
-@pytest.mark.parametrize("name", ["mcu-20khz", "paper-20khz"])   # the paper and the sampled formulation
+@pytest.mark.parametrize("name", ["mcu-20khz", "paper-20khz",   # the paper and the sampled formulation
+                                  *[pytest.param(n, marks=pytest.mark.slow)
+                                    for n in ("paper-10khz", "actuator-150V-10khz", "actuator-150V-20khz")]])
 def test_replay_at_the_mcu_rate_agrees_on_the_model_branch(tmp_path, name):
-    """The same replay at 20 kHz (Ts = 50 us): the goal is >= 95 % on the model's branch,
-    every flip explained by its surface."""
+    """The same replay at the MCU rates (Ts = 50 or 100 us): the goal is >= 95 % on the model's
+    branch, every flip explained by its surface."""
     target.require_toolchain()
     path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
     if not path.exists():
@@ -226,6 +249,27 @@ def test_closed_loop_trajectory_within_propagated_float32_bound(loop):
     assert np.isfinite(loop.max_bound_y) and np.isfinite(loop.max_bound_v)
     assert loop.ratio_y <= 1.0
     assert loop.ratio_v <= 1.0
+
+
+MCU_RATE_CONFIGS = ["mcu-20khz", "paper-10khz", "paper-20khz", "actuator-150V-10khz", "actuator-150V-20khz"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", MCU_RATE_CONFIGS)
+def test_closed_loop_at_the_mcu_rate_every_step_is_the_model_map(tmp_path, name):
+    """10 000 on-target steps of each MCU-rate config against the model's one-step map. A step
+    near several surfaces at once (theta_p_hat components on their box bounds with rates within
+    rounding of 0) is answered on a joint flip; without it paper-10khz fails step 8760 and
+    actuator-150V-20khz step 5027."""
+    target.require_toolchain()
+    path = Path(__file__).resolve().parents[1] / "configs" / f"{name}.toml"
+    cfg = piezoctl.load_config(str(path))
+    S = pil.setup(cfg)
+    elf = pil.build_pil_firmware(pil.render_c(cfg, tmp_path / "gen"), tmp_path / "build")
+    loop = pil.run_loop(S, elf, pil.MIN_LOOP_SAMPLES)
+    print(f"\n{name}: {loop.shadow_passed}/{loop.n} steps, max strict |dev|/tol {loop.shadow_max_ratio:.3f}, "
+          f"flipped {[(r.name, r.flipped, r.joint) for r in loop.shadow_surfaces if r.flipped]}")
+    assert loop.status_ok and loop.shadow_passed == loop.n and loop.shadow_max_ratio <= 1.0
 
 
 # ---------------------------------------------------------------- commands

@@ -99,10 +99,12 @@ def cmd_build(args) -> int:
 
 def _print_surfaces(what: str, rows) -> None:
     """One line per switching surface that some vector is near."""
-    print(f"  {what}: near / flip moves an output / answered on the flipped branch, per switching surface")
+    print(f"  {what}: near / flip moves an output / answered on a flipped branch / of which on a joint flip, "
+          "per switching surface")
     for row in rows:
         if row.near:
-            print(f"    {row.near:6d} {row.consequential:6d} {row.flipped:6d}  {row.name} [{row.comparisons} comparisons]")
+            print(f"    {row.near:6d} {row.consequential:6d} {row.flipped:6d} {row.joint:6d}  {row.name} "
+                  f"[{row.comparisons} comparisons]")
 
 
 def _print_replay_detail(r: pil.ReplayResult) -> None:

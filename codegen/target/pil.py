@@ -11,7 +11,10 @@ replay
     outputs; every output must be within its float32 bound of the model
     evaluated on the float32-rounded inputs, or the vector must lie within
     that bound of a switching surface (branch flip: either branch accepted,
-    counted and reported).
+    counted and reported). Near several surfaces at once, the firmware may take
+    the other side on a subset of them: each one alone and all at once are tried
+    first, then every subset of each group of near comparisons that reach a
+    common output (surfaces.joint_flips).
 
 closed loop
     The generated controller *and* plant step run in closed loop on the
@@ -424,6 +427,9 @@ def compare_replay(S: Setup, vec: Vectors, rows: np.ndarray) -> ReplayResult:
         ok_alt |= within(got, _eff(P, np.hstack(alt_val)), _eff(P, np.hstack(alt_err), err=True))
     main = (status == 0) & within(got, want, tol)
     ok = main | ((status == 0) & B.near & ok_alt)
+    inputs = [vec.x, vec.meas, vec.ref, np.tile(S.p_ctrl, (n, 1))]
+    joint = _joint_flips(S.ctrl, inputs, got, P, np.flatnonzero(~ok & (status == 0) & B.near), TANH_F32_ULP)
+    ok[list(joint)] = True
     labels = xlabels + ["v", "tau_pd", "saturated"]
     res = ReplayResult(n=n, passed=int(ok.sum()), strict=int((~B.near).sum()), flips=int(B.near.sum()),
                        main_branch=int(main.sum()))
@@ -431,9 +437,8 @@ def compare_replay(S: Setup, vec: Vectors, rows: np.ndarray) -> ReplayResult:
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(tol > 0, np.abs(got - want) / tol, np.where(got == want, 0.0, np.inf))
     res.max_rel_of_tol = float(np.max(ratio[strict])) if strict.any() else 0.0
-    inputs = [vec.x, vec.meas, vec.ref, np.tile(S.p_ctrl, (n, 1))]
     res.surfaces, conseq, res.flipped_at = surfaces.surface_table(S.ctrl, inputs, surface_names(S), got, P,
-                                                                  TANH_F32_ULP)
+                                                                  TANH_F32_ULP, joint=joint)
     res.consequential = int(conseq.sum())
     for kind in sorted(set(vec.kind)):
         idx = np.array([k == kind for k in vec.kind])
@@ -462,6 +467,15 @@ def compare_replay(S: Setup, vec: Vectors, rows: np.ndarray) -> ReplayResult:
 
 LOCKSTEP_OPS_PER_STEP = 64   #: tests/test_sil.py's per-step rounding budget (in u)
 CHECK_EVERY = 50             #: trajectory checkpoints (cost of the backward sweep)
+
+
+def _joint_flips(fn, inputs, got, P, rows, tanh_ulp=None, outputs=None) -> dict:
+    """surfaces.joint_flips on the given rows (vectors no single flip explains), keyed by row."""
+    if not len(rows):
+        return {}
+    found = surfaces.joint_flips(fn, [x[rows] for x in inputs], got[rows], P,
+                                 TANH_F32_ULP if tanh_ulp is None else tanh_ulp, outputs)
+    return {int(rows[r]): ks for r, ks in found.items()}
 
 
 def _accept(got, B: Bound, outputs, P=None) -> tuple[np.ndarray, np.ndarray]:
@@ -494,10 +508,16 @@ def shadow_check(S: Setup, xp0, xc0, rows, refs):
     Bc = f32_bound(S.ctrl, inputs, TANH_F32_ULP)
     got, P = np.hstack([xc[1:], v[:, None]]), effective_map(S.M, 1)[0]
     ok_c, r_c = _accept(got, Bc, (0, 1), P)
-    Bp = f32_bound(S.plant, [xp[:-1], xc[:-1, S.v_index:S.v_index + 1], v[:, None],
-                             np.full((n, 1), S.Ts), np.tile(S.p_plant, (n, 1))])
+    joint = _joint_flips(S.ctrl, inputs, _eff(P, got), P, np.flatnonzero(~ok_c & Bc.near), TANH_F32_ULP, (0, 1))
+    ok_c[list(joint)] = True
+    p_in = [xp[:-1], xc[:-1, S.v_index:S.v_index + 1], v[:, None], np.full((n, 1), S.Ts), np.tile(S.p_plant, (n, 1))]
+    Bp = f32_bound(S.plant, p_in)
     ok_p, r_p = _accept(xp[1:], Bp, (0,))
-    rows, _, _ = surfaces.surface_table(S.ctrl, inputs, surface_names(S), _eff(P, got), P, TANH_F32_ULP, (0, 1))
+    joint_p = _joint_flips(S.plant, p_in, xp[1:], np.eye(xp.shape[1]), np.flatnonzero(~ok_p & Bp.near),
+                           LIBM_ULP, (0,))
+    ok_p[list(joint_p)] = True
+    rows, _, _ = surfaces.surface_table(S.ctrl, inputs, surface_names(S), _eff(P, got), P, TANH_F32_ULP, (0, 1),
+                                        joint=joint)
     return ok_c & ok_p, int(Bc.near.sum() + Bp.near.sum()), float(max(r_c.max(), r_p.max())), rows
 
 

@@ -169,12 +169,116 @@ class SurfaceRow:
     name: str
     comparisons: int       # comparison instructions of the tape on this surface
     near: int              # vectors within rounding of one of them
-    consequential: int     # ... where its flip alone moves a compared output beyond the bound
-    flipped: int           # ... that the firmware answered on the flipped branch
+    consequential: int     # ... where its flip (alone, or in a joint flip) moves a compared output beyond the bound
+    flipped: int           # ... that the firmware answered on a flipped branch
+    joint: int = 0         # ... of those, answered only on a joint flip with other comparisons
+
+
+# ---------------------------------------------------------------- joint flips
+#
+# f32_bound's alternatives flip each near comparison alone, then all of them at once.
+# A vector may sit within rounding of several surfaces at once: two components of
+# theta_p_hat on their box bounds whose adaptation rates share one factor within
+# rounding of 0 (the rate's sign, the bound test hi + res <= lo and the clip tests of
+# the next step each read it). The float code then takes the other side on a subset of
+# those comparisons: neither one alone nor all of them (all of them also flips the
+# comparisons of unrelated states). Comparisons that reach disjoint compared outputs
+# are independent, so the subsets are searched per group of comparisons sharing an
+# output, each over every subset of the group.
+
+MAX_JOINT_GROUP = 12   #: largest group searched over every subset (2^12 rows in one tape pass)
+
+
+def comparison_cones(fn: ca.Function, outputs=None) -> dict[int, np.ndarray]:
+    """Comparison instruction -> mask over the compared output elements (the selected
+    outputs side by side) that its result can reach through the tape."""
+    outputs = tuple(range(fn.n_out())) if outputs is None else tuple(outputs)
+    offset, col = {}, 0
+    for j in outputs:
+        offset[j], col = col, col + fn.nnz_out(j)
+    taint = [0] * fn.sz_w()
+    reach = [0] * col
+    comps = []
+    for k in range(fn.n_instructions()):
+        op = _OP[fn.instruction_id(k)]
+        i, o = fn.instruction_input(k), fn.instruction_output(k)
+        if op == "OUTPUT":
+            if o[0] in offset:
+                reach[offset[o[0]] + o[1]] = taint[i[0]]
+            continue
+        t = 0 if op in ("INPUT", "CONST") else _or(taint[j] for j in i)
+        if op in _COMPARE:
+            t |= 1 << len(comps)
+            comps.append(k)
+        taint[o[0]] = t
+    return {k: np.array([(r >> b) & 1 for r in reach], dtype=bool) for b, k in enumerate(comps)}
+
+
+def _or(bits) -> int:
+    out = 0
+    for b in bits:
+        out |= b
+    return out
+
+
+def _groups(ks: list, cones: dict) -> list[list]:
+    """Near comparisons grouped by shared compared outputs (connected components)."""
+    groups: list[tuple[list, np.ndarray]] = []
+    for k in ks:
+        members, cols = [k], cones[k].copy()
+        keep = []
+        for g, gc in groups:
+            if np.any(gc & cols):
+                members, cols = g + members, cols | gc
+            else:
+                keep.append((g, gc))
+        groups = keep + [(members, cols)]
+    return groups
+
+
+def _subset_rows(group: list, limit: int) -> np.ndarray:
+    """(n_subsets, len(group)) flip masks: every subset, or each alone and all when the
+    group is larger than ``limit``."""
+    m = len(group)
+    if m <= limit:
+        codes = np.arange(1, 2 ** m)
+        return ((codes[:, None] >> np.arange(m)) & 1).astype(bool)
+    return np.vstack([np.eye(m, dtype=bool), np.ones((1, m), bool)])
+
+
+def joint_flips(fn, inputs, got, P, tanh_ulp: float, outputs=None, limit: int = MAX_JOINT_GROUP) -> dict:
+    """Per row: the fewest near comparisons, per group sharing an output, whose joint
+    flip puts every compared output (through P) within its bound; rows where no such
+    set exists are left out. ``inputs`` and ``got`` hold only the rows to search."""
+    n = len(got)
+    sel = (lambda arrs: np.hstack(arrs if outputs is None else [arrs[i] for i in outputs]))
+    outs, errs, near_at = _eval_tape(fn, inputs, n, tanh_ulp=tanh_ulp)
+    main_ok = np.abs(got - sel(outs) @ P.T) <= sel(errs) @ np.abs(P).T
+    cones = {k: (np.abs(P) @ c) > 0 for k, c in comparison_cones(fn, outputs).items()}
+    found = {}
+    for r in range(n):
+        ks = [k for k, m in near_at.items() if m[r]]
+        chosen, bad = [], ~main_ok[r]
+        for group, cols in _groups(ks, cones):
+            if not np.any(bad & cols):
+                continue   # this group's outputs agree on the model's branch
+            masks = _subset_rows(group, limit)
+            rows_in = [np.repeat(x[r:r + 1], len(masks), axis=0) for x in inputs]
+            ao, ae, _ = _eval_tape(fn, rows_in, len(masks), flip={k: masks[:, j] for j, k in enumerate(group)},
+                                   tanh_ulp=tanh_ulp)
+            ok = np.all((np.abs(got[r] - sel(ao) @ P.T) <= sel(ae) @ np.abs(P).T)[:, cols], axis=1)
+            if not ok.any():
+                break
+            best = np.flatnonzero(ok)[np.argmin(masks[ok].sum(axis=1))]
+            chosen += [k for j, k in enumerate(group) if masks[best, j]]
+            bad = bad & ~cols
+        if not bad.any():
+            found[r] = sorted(chosen)
+    return found
 
 
 def surface_table(fn, inputs, names: dict, got, P, tanh_ulp: float,
-                  outputs=None) -> tuple[list[SurfaceRow], np.ndarray, dict]:
+                  outputs=None, joint=None) -> tuple[list[SurfaceRow], np.ndarray, dict]:
     """Per surface: vectors near it, consequential flips, firmware flips.
 
     ``got`` holds the firmware's outputs, compared through P (the effective-state map)
@@ -182,17 +286,19 @@ def surface_table(fn, inputs, names: dict, got, P, tanh_ulp: float,
     comparison is flipped alone and re-evaluated with its own bound; ``outputs`` selects
     the kernel outputs compared (all by default). Returns the rows (most near first),
     per vector whether it is near a consequential surface, and for each vector the
-    firmware answered on a flipped branch the surfaces whose flip it matches."""
+    firmware answered on a flipped branch the surfaces whose flip it matches.
+    ``joint`` maps a vector to the comparisons of its joint flip (:func:`joint_flips`):
+    each of their surfaces counts it as near, consequential, flipped and joint."""
     n = len(got)
     sel = (lambda arrs: np.hstack(arrs if outputs is None else [arrs[i] for i in outputs]))
     outs, errs, near_at = _eval_tape(fn, inputs, n, tanh_ulp=tanh_ulp)
     main_v, main_e = sel(outs) @ P.T, sel(errs) @ np.abs(P).T
     on_main = within(got, main_v, main_e)
     count: dict[str, int] = {}
-    masks: dict[str, list] = {}  # name -> [near, consequential, flipped] vector masks
+    masks: dict[str, list] = {}  # name -> [near, consequential, flipped, joint] vector masks
     for k, mask in near_at.items():
         count[names[k]] = count.get(names[k], 0) + 1
-        m = masks.setdefault(names[k], [np.zeros(n, bool) for _ in range(3)])
+        m = masks.setdefault(names[k], [np.zeros(n, bool) for _ in range(4)])
         idx = np.flatnonzero(mask)
         if not len(idx):
             continue
@@ -203,6 +309,10 @@ def surface_table(fn, inputs, names: dict, got, P, tanh_ulp: float,
         m[0][idx] = True
         m[1][idx] |= ~within(alt_v, main_v[idx], main_e[idx])
         m[2][idx] |= ~on_main[idx] & within(got[idx], alt_v, alt_e)
+    for i, ks in (joint or {}).items():
+        for k in ks:
+            for j in range(4):
+                masks[names[k]][j][i] = True
     rows = [SurfaceRow(name, count[name], *(int(x.sum()) for x in m)) for name, m in masks.items()]
     conseq = np.zeros(n, bool)
     for m in masks.values():
