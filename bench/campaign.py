@@ -234,7 +234,8 @@ def main(argv=None):
             duhem, model, engine.plan(duhem, 1, 0, tmp / "acc", model=model))
         print(f"2. plant integration error, {acc['substeps']} against {acc['fine_substeps']} substeps, the plant alone "
               f"at the box corner {acc['corner']} under a case's commands ({acc['samples']} samples): max |dy| / A = "
-              f"{acc['error']:.3g}, tolerance {acc['tolerance']:.3g}", flush=True)
+              f"{acc['error']:.3g}, tolerance {acc['tolerance']:.3g}; max |dy'| / (A 2 pi f) = {acc['error_y_dot']:.3g}",
+              flush=True)
         if a.only_driver or a.cases == 0:
             raise _Done
         runs = {}

@@ -8,13 +8,15 @@ by the commands that drive it. So it is measured, not assumed: the plant alone, 
 config's initial state, driven by the commands a case applied (the driver's trace, with
 its jittered intervals), at the box corner of the fastest and least damped mode (m lowest,
 k and c highest, b lowest), at n and at FINE_SUBSTEPS substeps; the error is
-max |y_n - y_fine| over every sample, over the amplitude A.
+max |y_n - y_fine| / A over every sample, and beside it max |y'_n - y'_fine| / (A 2 pi f),
+the measured rate's (A 2 pi f: the reference's peak rate, the unit of the y' noise).
 
-Why that bounds what the verdict can see: for any traces e and d, RMS(e + d) and
-max |e + d| differ from RMS(e) and max |e| by at most max |d| (triangle inequality), so an
-error below :func:`tolerance` moves a case's last-period fractions by at most TOL_SHARE of
-the tightest pass criterion. The closed loop's response to the change of n is measured
-beside it (bench/campaign.py, docs/campaign.md).
+What it bounds: for any traces e and d, RMS(e + d) and max |e + d| differ from RMS(e)
+and max |e| by at most max |d| (triangle inequality), so a y error below :func:`tolerance`
+moves a plant-alone trace's last-period fractions by at most TOL_SHARE of the tighter pass
+criterion. The closed loop is not continuous in its inputs (projection bounds, command
+limits, float32 rounding), so its verdicts are compared at n and at FINE_SUBSTEPS on whole
+campaigns beside it (bench/campaign.py, docs/campaign.md).
 """
 from __future__ import annotations
 
@@ -45,14 +47,14 @@ def fastest_corner(cfg, row) -> dict:
 
 
 def plant_y(M, substeps, x0, p_plant, v, h):
-    """y after each sample of the plant alone: v ramps v[j] -> v[j+1] over h[j]."""
+    """(y, y') after each sample of the plant alone: v ramps v[j] -> v[j+1] over h[j]."""
     import casadi as ca
 
     step = build.plant_function(M, "plant_y", substeps)
     x, u, p = step.sx_in(0), ca.SX.sym("u", 3), step.sx_in(4)
     f = ca.Function("plant_u", [x, u, p], [step(x, u[0], u[1], u[2], p)]).mapaccum(len(h))
     U = np.vstack([v[:-1], v[1:], h])
-    return np.asarray(f(np.asarray(x0, dtype=float), U, np.asarray(p_plant, dtype=float)))[0]
+    return np.asarray(f(np.asarray(x0, dtype=float), U, np.asarray(p_plant, dtype=float)))[:2]
 
 
 def integration_error(cfg, M, plan, samples=20000, substeps=None, model=None) -> dict:
@@ -72,6 +74,9 @@ def integration_error(cfg, M, plan, samples=20000, substeps=None, model=None) ->
     h = np.diff(t)
     corner = prepare(fastest_corner(cfg, {k: row[k] for k in row if k not in native._PREPARED}), cfg, M, plan.seed)
     y = {s: plant_y(M, s, corner["x_plant0"], corner["p_plant"], v, h) for s in (n, FINE_SUBSTEPS)}
-    err = float(np.max(np.abs(y[n] - y[FINE_SUBSTEPS]))) / row["amplitude"]
-    return dict(model=model, substeps=n, fine_substeps=FINE_SUBSTEPS, samples=len(h), error=err, tolerance=tolerance(cfg),
+    A, rate = row["amplitude"], row["amplitude"] * 2 * np.pi * row["frequency_hz"]
+    e_y = float(np.max(np.abs(y[n][0] - y[FINE_SUBSTEPS][0]))) / A
+    e_yd = float(np.max(np.abs(y[n][1] - y[FINE_SUBSTEPS][1]))) / rate
+    return dict(model=model, substeps=n, fine_substeps=FINE_SUBSTEPS, samples=len(h), error=e_y,
+                error_y_dot=e_yd, tolerance=tolerance(cfg),
                 corner={p: corner[p] for p in "mbkc"})
