@@ -41,7 +41,13 @@ import numpy as np
 U32 = 2.0 ** -24          #: unit roundoff of float32, round to nearest
 U64 = 2.0 ** -53          #: the double model's own unit roundoff
 SUBNORMAL = 2.0 ** -149   #: absolute rounding floor (smallest subnormal)
-LIBM_ULP = 2.0            #: newlib expf/expm1f/tanhf vs exact, in float32 ulp
+#: newlib expf/expm1f/tanhf vs exact, in float32 ulp. Measured for expf and expm1f on the
+#: Cortex-M4F (QEMU; Debian's newlib 3.3.0, the fdlibm float versions) against newlib's double
+#: exp/expm1 there, at every argument the tapes of the MCU-rate configs evaluate along 10 000
+#: loop steps (+-2 ulp) and 2^14 float32 per binade of that range: max 0.841 ulp (expf) and
+#: 0.747 ulp (expm1f), a sample and not every float32 (bench/libm_target.py; tests/test_pil.py
+#: repeats a small one and fails above this constant).
+LIBM_ULP = 2.0
 #: Error bound of the generated float32 tanh (codegen/cgen_f32.py TANHF_C, called by
 #: the f32 controller kernel for every tape tanh) against the exact tanh, in float32
 #: ulp of the result: |t(x) - tanh x| <= TANH_F32_ULP * ulp(fl32(tanh x)), with

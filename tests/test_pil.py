@@ -272,6 +272,25 @@ def test_closed_loop_at_the_mcu_rate_every_step_is_the_model_map(tmp_path, name)
     assert loop.status_ok and loop.shadow_passed == loop.n and loop.shadow_max_ratio <= 1.0
 
 
+def test_newlib_exp_on_target_is_within_the_libm_bound():
+    """newlib's expf/expm1f on the M4F (the plant step's, and init's parameter-only exp) at the
+    arguments a sampled config's tapes evaluate (+-2 ulp) and a sample of each binade of that
+    range, against newlib's double exp on the target: within f32_bound.LIBM_ULP. A correctly
+    rounded result is off by up to 0.5 ulp, so a maximum below 0.25 would mean the harness
+    measures nothing (bench/libm_target.py has the full-size run)."""
+    import importlib.util
+
+    target.require_toolchain()
+    root = Path(__file__).resolve().parents[1]
+    spec = importlib.util.spec_from_file_location("libm_target", root / "bench" / "libm_target.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    res = bench.measure(piezoctl.load_config(str(root / "configs" / "paper-20khz.toml")), 300, 128)
+    worst = {k: v for k, v in res.items() if isinstance(k, tuple)}
+    print(f"\nnewlib on target, float32 ulp: {worst}")
+    assert all(0.25 < ulp <= pil.LIBM_ULP for ulp, _ in worst.values()), worst
+
+
 # ---------------------------------------------------------------- commands
 
 
