@@ -222,6 +222,8 @@ def cmd_run(args) -> int:
     except ConfigError:
         _progress(1, n, STAGES[0].name, "FAIL", time.perf_counter() - t0)
         raise  # the CLI prints the one-line error and exits 2; nothing was written
+    from piezoctl.verify import linear
+    linear.require_frozen_loop_plant(cfg)  # the stability stage's; refused before any stage runs
     out = Path(getattr(args, "out", None) or "./piezoctl-out")
     stages = None
     n_campaign = getattr(args, "campaign", None)

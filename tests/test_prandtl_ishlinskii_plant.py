@@ -134,6 +134,28 @@ def test_continuous_loop_refuses_a_prandtl_ishlinskii_plant_with_one_line(tmp_pa
     assert not out.exists()
 
 
+@pytest.mark.parametrize("argv", [("stability",), ("run", "--out", "{out}"),
+                                  ("tune", "--sample-rate", "20000", "--out", "{out}")])
+def test_frozen_loop_analyses_refuse_a_prandtl_ishlinskii_plant_with_one_line(tmp_path, argv):
+    """The frozen-loop analyses place operating points on the (y, y', tau_pr) state; a plant
+    with plays is refused up front, with one line naming the key, and nothing is written."""
+    out = tmp_path / "out"
+    p = _cli(*[a.format(out=out) for a in argv], "--config", PI_CFG)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("piezoctl: error: hysteresis.model: the frozen-loop")
+    assert not out.exists()
+
+
+def test_frozen_loop_linearization_refuses_plays_in_the_state():
+    """The mechanism, not only the CLI: the linearization every frozen-loop analysis builds."""
+    from piezoctl.config import ConfigError
+    from piezoctl.verify import linear
+    M = piezoctl.build_model(load_config(PI_CFG))
+    with pytest.raises(ConfigError, match="hysteresis.model"):
+        linear.CTLinearization(M)
+
+
 def test_baseline_margins_freeze_the_plays_without_losing_an_eigenvalue():
     """verify.baseline_margins drops the plays from the frozen loop: the full closed frozen loop's
     eigenvalues are the reduced loop's plus one per play, 1 (inside its band) or 0 (on an edge)."""

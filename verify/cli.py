@@ -86,6 +86,7 @@ def format_stability(r):
 def cmd_stability(args):
     cfg = load_config(args.config)
     gains.uncertainty_box(cfg)  # undefined bounds -> ConfigError before any work
+    linear.require_frozen_loop_plant(cfg)
     r = stability_report(cfg)
     print(_json(r) if args.json else format_stability(r))
     if r["max_stable_Ts"] is None:
@@ -98,6 +99,7 @@ def cmd_tune(args):
     gains.uncertainty_box(cfg)
     rate = args.sample_rate
     if rate is not None:  # the rate must give a sample period this config accepts
+        linear.require_frozen_loop_plant(cfg)  # the sampled-data margins are its objectives
         at_rate = copy_config(cfg)
         at_rate["target"]["sample_period"] = 1.0 / rate
         try:

@@ -72,6 +72,26 @@ def reference_at(M, t):
     return np.array(M.functions["reference"](t, r["amplitude"], r["frequency_hz"])).ravel()
 
 
+#: Hysteresis models whose plant state is (y, y', tau_pr): the frozen-loop analyses place
+#: their operating points on that state's ideal manifold and Duhem branches.
+FROZEN_LOOP_MODELS = ("piezo", "piecewise_linear", "bouc_wen")
+
+
+def require_frozen_loop_plant(cfg):
+    """ConfigError unless the plant's hysteresis has the (y, y', tau_pr) state these analyses use.
+
+    A Prandtl-Ishlinskii plant carries its plays in the state, and where they sit on the
+    reference depends on the whole history, not on the reference point; such a plant is
+    checked in the sampled simulation, by the sampled baseline's margins along a run, and
+    in the campaign."""
+    from piezoctl.config import ConfigError
+    model = cfg["hysteresis"]["model"]
+    if model not in FROZEN_LOOP_MODELS:
+        raise ConfigError("hysteresis.model", f"the frozen-loop stability analysis needs one of "
+                          f"{', '.join(FROZEN_LOOP_MODELS)}, got {model!r} (its plays' positions depend "
+                          f"on the history: use simulate --loop sampled or campaign)")
+
+
 def ideal_plant_state(M, ref):
     """(y, y', tau_pr) on the reference: tau_pr from the (affine) plant block."""
     p = M.cfg["plant"]
@@ -129,6 +149,7 @@ class CTLinearization:
     """Exact Jacobians of closed_loop_ct and of its actuator channel (v')."""
 
     def __init__(self, M):
+        require_frozen_loop_plant(M.cfg)
         self.M = M
         F = M.functions
         LP, LC = M.layouts["x_plant"], M.layouts["x_ctrl_ct"]
