@@ -158,6 +158,11 @@ def _arith(op, a, b, ea, eb, tanh_ulp=LIBM_ULP, expm1_ulp=LIBM_ULP):
             return -a, ea
         if op == "FABS":
             return np.abs(a), ea
+        if op == "SIGN":
+            # exact where the error interval keeps a's sign; where it reaches 0 the float
+            # result may be any of -1, 0, 1: |sign(a)| + 1 covers every one of them
+            r = np.sign(a)
+            return r, np.where(np.abs(a) > ea, 0.0, np.abs(r) + 1.0)
         if op in ("FMIN", "FMAX"):
             return _minmax(op, a, b, ea, eb)
         if op == "EXP":
