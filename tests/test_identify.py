@@ -188,7 +188,8 @@ def test_committed_actuator_configs_state_their_origin_and_meet_the_gain_conditi
     assert all(c["holds"] and c["margin"] >= 0.1 * (1 - 1e-3) for c in conds), conds
 
 
-@pytest.mark.parametrize("name", ["actuator-150V", "actuator-150V-20khz", "actuator-150V-10khz"])
+@pytest.mark.parametrize("name", ["actuator-150V", "actuator-150V-20khz", "actuator-150V-10khz",
+                                  "actuator-150V-bouc_wen", "actuator-150V-prandtl_ishlinskii"])
 def test_actuator_configs_carry_the_record_s_bouc_wen_and_play_fits(name):
     """The other hysteresis models of an actuator config (the campaign's Bouc-Wen and
     Prandtl-Ishlinskii plants) are the fits to the same record, in the config's unit of tau
@@ -201,5 +202,5 @@ def test_actuator_configs_carry_the_record_s_bouc_wen_and_play_fits(name):
         assert h[key] == pytest.approx(s * bw[key], rel=1e-15), key
     assert (h["bw_beta"], h["bw_gamma"], h["pi_r_max"]) == (bw["bw_beta"], bw["bw_gamma"], pi["pi_r_max"])
     assert np.allclose(h["pi_weights"], s * np.array(pi["pi_weights"]), rtol=1e-15, atol=0)
-    # the Bouc-Wen's band slope d is the Duhem's a within the fits' spread (0.2157 against 0.2185)
-    assert h["bw_d"] == pytest.approx(h["a"], rel=0.05)
+    if h["model"] == "piezo":  # the Bouc-Wen's band slope d is the Duhem's a within the fits' spread
+        assert h["bw_d"] == pytest.approx(h["a"], rel=0.05)
