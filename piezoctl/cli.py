@@ -324,6 +324,10 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_BAD_INPUT
         return EXIT_OK if rc is None else int(rc)
     except KeyboardInterrupt:
+        # a second interrupt still pending (a library's own handler may re-raise the signal)
+        # must not turn exit 130 into death by SIGINT during shutdown
+        import signal
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         # outputs are staged and swapped in at the end: an interrupted run leaves none
         print("piezoctl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -367,6 +367,22 @@ def test_real_sigint_exits_130_and_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def test_an_interrupt_pending_after_the_first_still_exits_130(tmp_path):
+    """A second SIGINT raised after the first was handled (as a library restoring its own
+    handler can) is ignored: the process exits 130 with one line, not by the signal."""
+    code = ("import os, signal, sys\n"
+            "from piezoctl import cli\n"
+            "def interrupted(args):\n"
+            "    raise KeyboardInterrupt\n"
+            "cli.resolve_handler = lambda command: interrupted\n"
+            "rc = cli.main(['config', 'show'])\n"
+            "os.kill(os.getpid(), signal.SIGINT)\n"
+            "sys.exit(rc)\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert p.stderr.splitlines() == ["piezoctl: interrupted"]
+
+
 def test_concurrent_generate_into_one_dir_fails_clearly(tmp_path, capsys):
     out = tmp_path / "gen"
     with outdir.staged_dir(out) as stage:
