@@ -304,9 +304,19 @@ def _check_out(args) -> None:
     check_out(out, "--out", is_file=args.handler_key in _OUT_FILE)
 
 
+def threading_main() -> bool:
+    """True in the main thread, the only one that may set a signal handler."""
+    import threading
+    return threading.current_thread() is threading.main_thread()
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+
+    from piezoctl import outdir
     from piezoctl.config import ConfigError
 
+    prev = signal.signal(signal.SIGINT, outdir.on_sigint) if threading_main() else None
     try:
         parser = build_parser()
         args = parser.parse_args(argv)  # bad arguments: one line, exit 2
@@ -322,15 +332,22 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as e:
             error(str(e))
             return EXIT_BAD_INPUT
+        if outdir.INTERRUPTS:  # a Ctrl-C swallowed on the way still ends the command as one
+            raise KeyboardInterrupt
         return EXIT_OK if rc is None else int(rc)
     except KeyboardInterrupt:
         # a second interrupt still pending (a library's own handler may re-raise the signal)
         # must not turn exit 130 into death by SIGINT during shutdown
-        import signal
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        if prev is not None:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            prev = None
+        outdir.INTERRUPTS.clear()
         # outputs are staged and swapped in at the end: an interrupted run leaves none
         print("piezoctl: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    finally:
+        if prev is not None:
+            signal.signal(signal.SIGINT, prev)
 
 
 if __name__ == "__main__":

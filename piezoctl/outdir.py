@@ -31,6 +31,17 @@ from piezoctl.config import ConfigError
 __all__ = ["check_out", "staged_dir", "OutLocked"]
 
 _PID_FILE = ".piezoctl-writer"
+
+#: SIGINTs seen by :func:`on_sigint`. A library that checks for signals itself (CasADi
+#: calls PyErr_CheckSignals inside its evaluations) can swallow the KeyboardInterrupt, so
+#: the record is what staged_dir consults before it swaps a result in.
+INTERRUPTS: list = []
+
+
+def on_sigint(signum, frame):
+    """SIGINT handler of the CLI: remember the interrupt, then raise as Python's does."""
+    INTERRUPTS.append(signum)
+    raise KeyboardInterrupt
 _AT_FDCWD, _RENAME_EXCHANGE = -100, 2
 
 
@@ -175,6 +186,8 @@ def staged_dir(out: str | os.PathLike, flag: str = "--out", owned=None, mark: bo
     _take_lock(stage, out, flag)
     try:
         yield stage
+        if INTERRUPTS:  # interrupted, and the exception lost on the way: never swap in
+            raise KeyboardInterrupt
         (stage / _PID_FILE).unlink()
         if mark:
             (stage / MARKER).write_text("written by piezoctl; the next run replaces this directory whole\n")

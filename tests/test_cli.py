@@ -383,6 +383,28 @@ def test_an_interrupt_pending_after_the_first_still_exits_130(tmp_path):
     assert p.stderr.splitlines() == ["piezoctl: interrupted"]
 
 
+def test_an_interrupt_a_library_swallows_still_exits_130_and_writes_nothing(tmp_path):
+    """A Ctrl-C whose KeyboardInterrupt a library catches (CasADi checks signals inside its
+    evaluations) still ends the command: exit 130, one line, and the staged output is not
+    swapped in."""
+    code = ("import os, signal, sys, time\n"
+            "from piezoctl import cli, outdir\n"
+            "def swallowing(args):\n"
+            "    with outdir.staged_dir('OUT') as stage:\n"
+            "        (stage / 'x').write_text('x')\n"
+            "        try:\n"
+            "            os.kill(os.getpid(), signal.SIGINT)\n"
+            "            time.sleep(5)\n"
+            "        except KeyboardInterrupt:\n"
+            "            pass\n"
+            "cli.resolve_handler = lambda command: swallowing\n"
+            "sys.exit(cli.main(['config', 'show']))\n")
+    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert p.stderr.splitlines() == ["piezoctl: interrupted"]
+    assert sorted(q.name for q in tmp_path.iterdir()) == []
+
+
 def test_concurrent_generate_into_one_dir_fails_clearly(tmp_path, capsys):
     out = tmp_path / "gen"
     with outdir.staged_dir(out) as stage:
