@@ -317,6 +317,7 @@ def main(argv: list[str] | None = None) -> int:
     from piezoctl.config import ConfigError
 
     prev = signal.signal(signal.SIGINT, outdir.on_sigint) if threading_main() else None
+    outdir.INTERRUPTS.clear()  # this command's interrupts only
     try:
         parser = build_parser()
         args = parser.parse_args(argv)  # bad arguments: one line, exit 2
@@ -332,9 +333,10 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as e:
             error(str(e))
             return EXIT_BAD_INPUT
-        if outdir.INTERRUPTS:  # a Ctrl-C swallowed on the way still ends the command as one
+        rc = EXIT_OK if rc is None else int(rc)
+        if outdir.INTERRUPTS and rc != EXIT_INTERRUPTED:  # swallowed on the way: still an interrupt
             raise KeyboardInterrupt
-        return EXIT_OK if rc is None else int(rc)
+        return rc  # (a command that reported its own interrupt returns 130 itself)
     except KeyboardInterrupt:
         # a second interrupt still pending (a library's own handler may re-raise the signal)
         # must not turn exit 130 into death by SIGINT during shutdown
