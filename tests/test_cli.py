@@ -367,6 +367,13 @@ def test_real_sigint_exits_130_and_writes_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == []
 
 
+def _exits_130_with_one_line(code, cwd):
+    """Run *code* in a fresh interpreter: exit 130 and the one interrupted line."""
+    p = subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 130, p.stderr
+    assert p.stderr.splitlines() == ["piezoctl: interrupted"]
+
+
 def test_an_interrupt_pending_after_the_first_still_exits_130(tmp_path):
     """A second SIGINT raised after the first was handled (as a library restoring its own
     handler can) is ignored: the process exits 130 with one line, not by the signal."""
@@ -378,9 +385,7 @@ def test_an_interrupt_pending_after_the_first_still_exits_130(tmp_path):
             "rc = cli.main(['config', 'show'])\n"
             "os.kill(os.getpid(), signal.SIGINT)\n"
             "sys.exit(rc)\n")
-    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 130, p.stderr
-    assert p.stderr.splitlines() == ["piezoctl: interrupted"]
+    _exits_130_with_one_line(code, tmp_path)
 
 
 def test_an_interrupt_a_library_swallows_still_exits_130_and_writes_nothing(tmp_path):
@@ -399,9 +404,7 @@ def test_an_interrupt_a_library_swallows_still_exits_130_and_writes_nothing(tmp_
             "            pass\n"
             "cli.resolve_handler = lambda command: swallowing\n"
             "sys.exit(cli.main(['config', 'show']))\n")
-    p = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
-    assert p.returncode == 130, p.stderr
-    assert p.stderr.splitlines() == ["piezoctl: interrupted"]
+    _exits_130_with_one_line(code, tmp_path)
     assert sorted(q.name for q in tmp_path.iterdir()) == []
 
 
