@@ -204,3 +204,33 @@ def test_actuator_configs_carry_the_record_s_bouc_wen_and_play_fits(name):
     assert np.allclose(h["pi_weights"], s * np.array(pi["pi_weights"]), rtol=1e-15, atol=0)
     if h["model"] == "piezo":  # the Bouc-Wen's band slope d is the Duhem's a within the fits' spread
         assert h["bw_d"] == pytest.approx(h["a"], rel=0.05)
+
+
+def test_fit_writes_the_other_plant_models_from_fits_to_the_same_record(tmp_path):
+    """identify fit of one model writes the other plant models' keys (bw_*, pi_*: the
+    campaign's Bouc-Wen and Prandtl-Ishlinskii plants) from their own fits to the same
+    record and samples, not from the base config (the embedded default's are the paper's
+    plant, in its units)."""
+    from piezoctl.config import default_config
+    from piezoctl.identify import to_config
+
+    out = tmp_path / "pi.toml"
+    assert main(["identify", "fit", str(SLICE), "--model", "prandtl_ishlinskii", "--resonance-hz", "975",
+                 "--damping", "0.03", "--out", str(out)]) == 0
+    h = load_config(out)["hysteresis"]
+    rec = record.load_record(SLICE)
+    seg = record.segment(rec, pipeline.settle_time(975.0, 0.03))
+    others = pipeline.other_fits(rec, "prandtl_ishlinskii", seg)
+    assert set(others) == {"bouc_wen"}
+    bw = others["bouc_wen"]["params"]
+    assert (h["bw_d"], h["bw_A"], h["bw_beta"], h["bw_gamma"]) == (bw["d"], bw["A"], bw["beta"], bw["gamma"])
+    paper = default_config()["hysteresis"]
+    assert all(h[k] != paper[k] for k in ("bw_d", "bw_A", "bw_beta"))
+    assert "# OTHER MODELS: hysteresis.bw_* from the bouc_wen fit" in out.read_text(encoding="utf-8")
+    # a piezo fit gets both, the plays with the record's thresholds
+    both = to_config.other_model_keys("piezo", pipeline.other_fits(rec, "piezo", seg))
+    assert set(both) == {"bw_d", "bw_A", "bw_beta", "bw_gamma", "pi_r_max", "pi_weights"}
+    assert both["bw_d"] == bw["d"] and both["pi_r_max"] == models.pi_r_max(rec) == h["pi_r_max"]
+    assert both["pi_weights"] == h["pi_weights"]    # the PI fit is the main fit of `out`
+    with pytest.raises(ValueError, match="no fit of bouc_wen"):
+        to_config.other_model_keys("prandtl_ishlinskii", {})

@@ -8,7 +8,10 @@ Steps (docs/identification.md):
 3. validation: refit on the first loops only (``fit.split``), predict from rest over
    the whole record, score the last loops; the linear fit (gain + offset) on the same
    samples is the baseline;
-4. the config (``to_config``), with gains from the continuous-time tuner over the
+4. the other plant models' fits to the same record (``other_fits``: Bouc-Wen and
+   Prandtl-Ishlinskii, whichever ``--model`` is not), for their keys in the config: the
+   campaign's plants of those models;
+5. the config (``to_config``), with gains from the continuous-time tuner over the
    identified boxes.
 """
 from __future__ import annotations
@@ -42,12 +45,31 @@ def _window(n, a, b):
     return w
 
 
-def identify(rec, model, f_n, zeta):
-    """Everything ``identify fit`` reports, as a dict (arrays included for the plots)."""
-    seg = record.segment(rec, settle_time(f_n, zeta))
+def _spec(model, rec):
     spec = models.SPECS[model]()
     if getattr(spec, "linear", False):
         spec.r_max = models.pi_r_max(rec)
+    return spec
+
+
+def other_fits(rec, model, seg):
+    """{plant model: its whole-record fit} for the plant-only models of the config
+    (to_config.OTHER_PLANT_MODELS) other than *model*: each on the same record and samples
+    as the main fit, so the config's keys of every model describe this actuator."""
+    out = {}
+    for m in to_config.OTHER_PLANT_MODELS:
+        if m == model:
+            continue
+        spec = _spec(m, rec)
+        f = fit.fit_model(spec, rec, seg.mask(spec.remanent))
+        out[m] = dict(params=f.as_dict(), r_max=getattr(spec, "r_max", None), fit_rms_um=f.rms)
+    return out
+
+
+def identify(rec, model, f_n, zeta):
+    """Everything ``identify fit`` reports, as a dict (arrays included for the plots)."""
+    seg = record.segment(rec, settle_time(f_n, zeta))
+    spec = _spec(model, rec)
     sim = models.simulator(spec, rec.n)
     t0 = time.perf_counter()
     keep = seg.mask(spec.remanent)
@@ -76,7 +98,7 @@ def identify(rec, model, f_n, zeta):
                         split_t=float(rec.t[np.argmax(val)]), params=part.as_dict(),
                         linear_gain=gain, linear_offset=offset),
         whole_record=fit.errors(y_whole, rec.y, seg.keep), per_loop=_per_loop(y_whole, rec, seg),
-        not_identified=_not_identified(whole, rec),
+        not_identified=_not_identified(whole, rec), others=other_fits(rec, model, seg),
         y_val=y_val, y_whole=y_whole, y_lin=y_lin, val_mask=val)
 
 
@@ -102,7 +124,7 @@ def build_config(result):
     period = float(np.mean([rec.t[b] - rec.t[a] for a, b in seg.loops]))
     cfg = to_config.config_for(result["model"], p, result["se"], result["sd_loo"], result["resonance_hz"],
                                result["damping"], vmax, float(np.ptp(rec.y[seg.keep])), period,
-                               r_max=result["r_max"])
+                               r_max=result["r_max"], others=result["others"])
     # the gain conditions see the controller side only, so a Prandtl-Ishlinskii plant is
     # tuned on its nominal Duhem keys (the keys the controller reads)
     nominal = copy_config(cfg)
@@ -135,6 +157,7 @@ def header(result, argv):
         "measurement.offset_y",
     ]
     lines += [f"NOT IDENTIFIABLE: {k}: {why}" for k, why in result["not_identified"].items()]
+    lines += _other_lines(result)
     lines += [
         f"ASSUMED: resonance {result['resonance_hz']:.4g} Hz, damping ratio {result['damping']:.3g} "
         f"({result.get('dynamics_source', 'assumed')}): boxes "
@@ -151,6 +174,17 @@ def header(result, argv):
          "GAINS: the embedded default's: the continuous tuner found none over these boxes"),
     ]
     return "".join(f"# {ln}\n" for ln in lines)
+
+
+def _other_lines(result):
+    """The header's account of the other plant models' keys."""
+    if not result.get("others"):
+        return []
+    keys = {"bouc_wen": "hysteresis.bw_*", "prandtl_ishlinskii": "hysteresis.pi_*"}
+    fits = "; ".join(f"{keys[m]} from the {m} fit (whole-record RMS {o['fit_rms_um']:.4g} um)"
+                     for m, o in result["others"].items())
+    return [f"OTHER MODELS: {fits}: fits to the same record and samples, the plants of the campaign's cases "
+            "of those models"]
 
 
 def config_text(result, args):

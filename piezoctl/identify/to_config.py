@@ -36,6 +36,9 @@ TS_ASSUMED = 5.0e-5
 #: the reference amplitude, as a fraction of the record's half-span
 REF_FRACTION = 0.75
 V_S_FACTOR = models.V_S_MAX
+#: the plant-only hysteresis models whose keys every config carries (the campaign's other
+#: plants); a fitted config takes each from a fit to the same record (pipeline.other_fits)
+OTHER_PLANT_MODELS = ("bouc_wen", "prandtl_ishlinskii")
 
 
 def half_width(x, se, sd):
@@ -86,6 +89,27 @@ def _shape_keys(model, p, v_lim, r_max):
     return dict(alpha=1.0 / r_max, a=sum(w), b_bar=max(w[0], 1e-3 * sum(w)), pi_r_max=r_max, pi_weights=w, **v_s)
 
 
+def _plant_model_keys(model, p, r_max):
+    """The [hysteresis] keys of a plant-only model's fit (data units, c = 1)."""
+    if model == "bouc_wen":
+        return dict(bw_d=p["d"], bw_A=p["A"], bw_beta=p["beta"], bw_gamma=p["gamma"])
+    return dict(pi_r_max=r_max, pi_weights=_pi_weights(p))
+
+
+def other_model_keys(model, others):
+    """The keys of OTHER_PLANT_MODELS besides *model*, from *others* ({model: dict(params,
+    r_max)}: their fits to the same record). A missing one is an error: the base config's
+    values are another plant's (the embedded default's are the paper's, in its units)."""
+    out = {}
+    for m in OTHER_PLANT_MODELS:
+        if m == model:
+            continue
+        if m not in (others or {}):
+            raise ValueError(f"config_for: no fit of {m} to the record (its keys would be the base config's)")
+        out.update(_plant_model_keys(m, others[m]["params"], others[m].get("r_max")))
+    return out
+
+
 def band_gain(model, p, se, sd):
     """(K_a, se, sd): the gain of (16) the controller's boxes are built around."""
     key = {"piezo": "a", "piecewise_linear": "a1", "bouc_wen": "d"}.get(model)
@@ -96,17 +120,18 @@ def band_gain(model, p, se, sd):
     return sum(_pi_weights(p)), sd.get("sum_w", 0.0), sd.get("sum_w", 0.0)
 
 
-def config_for(model, p, se, sd, f_n, zeta, v_lim, span, period, r_max=None, base=None):
+def config_for(model, p, se, sd, f_n, zeta, v_lim, span, period, r_max=None, base=None, others=None):
     """A complete config for an identified Duhem model (dicts keyed by parameter).
 
     Set from the record: amplifier limits +-v_lim (its largest |v|), reference
-    amplitude REF_FRACTION of the half-span at the excitation period (2 digits).
+    amplitude REF_FRACTION of the half-span at the excitation period (2 digits), the keys
+    of the other plant models from *others* (other_model_keys).
     Assumed: target.dv_max (DV_MAX_ASSUMED), target.sample_period (TS_ASSUMED).
     """
     cfg = copy_config(base or default_config())
     cfg["plant"].update(plant_from_dynamics(f_n, zeta))
     h = cfg["hysteresis"]
-    h.update(model=model, **_shape_keys(model, p, v_lim, r_max))
+    h.update(model=model, **_shape_keys(model, p, v_lim, r_max), **other_model_keys(model, others))
     a, a_se, a_sd = band_gain(model, p, se, sd)
     wa = half_width(a, a_se, a_sd)
     b = cfg["bounds"]
