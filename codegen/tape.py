@@ -29,8 +29,8 @@ from . import cgen_f32
 # * fmin/fmax as compare-and-select (_MINMAX), the negation of a comparison
 #   inlined at its uses, tanh and expm1 as the generated float32 functions in the
 #   float build (cgen_f32.TANHF_C, EXPM1F_C);
-# * the non-finite check of the result (finite_check): z += r*0 for every stored
-#   computed output r, and the kernel returns 1 if z is NaN;
+# * the non-finite check of the result (finite_check): z *= r for every stored
+#   computed output r, from z = 0, and the kernel returns 1 if z is NaN;
 # * parameter-only values (hoisted_nodes): the costly nodes whose operands depend on
 #   the parameter input and constants only are computed by a second function
 #   (precompute_c: init calls it once) from the same nodes, and the step reads them
@@ -251,9 +251,12 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> s
     ``calls`` maps a CasADi operation to the C function called for it instead of
     libm's (the float build: cgen_f32.GENERATED, the generated float32 tanh and
     expm1). With ``finite_check`` the
-    body also accumulates ``z += r*0.`` right after each computed real output r is
-    stored (r*0 is NaN iff r is NaN or +-Inf, else +-0: IEEE, never -ffast-math) and
-    the caller returns on z (see emit_kernel). Outputs that are inputs or constants
+    body also multiplies ``z *= r`` right after each computed real output r is
+    stored, from z = 0: z stays +-0 while every r is finite (+-0 times a finite r,
+    which cannot overflow) and is NaN from the first r that is NaN or +-Inf on (0 times
+    +-Inf is NaN, NaN propagates: IEEE, never -ffast-math); the caller returns on z
+    (see emit_kernel). One multiply per output (a sum of r*0 would be a
+    multiply-accumulate: VMLA, 3 cycles on the Cortex-M4F; VMUL 1). Outputs that are inputs or constants
     are not added: the API checks the measurement and the reference, and the state
     is finite because only finite results are committed. Comparison results stored
     as reals (0./1.) are finite and not added either.
@@ -353,7 +356,7 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> s
         lines.append(f"  {name(k)}={e};")
         lines += [f"  {out(i, j)}={real(o)};" for i, j, o in stores.get(k, [])]
         if finite_check and k in stores and not is_bool[k]:
-            lines.append(f"  z+={name(k)}*0.;")
+            lines.append(f"  z*={name(k)};")
         if k not in last:  # only stored: dead now
             free[is_bool[k]].append(names[k])
     head = _decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True])

@@ -52,6 +52,17 @@ def phi1(x):
     return ca.if_else(x > 1e-12, -ca.expm1(-x) / ca.fmax(x, 1e-12), 1 - x / 2)
 
 
+def reciprocal(Ts):
+    """1/Ts, as a node of its own: every rate of the step is a product with it.
+
+    A parameter-only division, which the firmware computes once at init
+    (codegen/tape.py hoisted_nodes) instead of one division per rate per step. Written
+    2/(2*Ts): CasADi rewrites x*(1/Ts) into x/Ts, not x*(2/(2*Ts)); the value is 1/Ts
+    exactly, in every precision (the factors 2 are exact).
+    """
+    return 2 / (2 * Ts)
+
+
 def velocity_gains(omega_v, Ts):
     """(l1, l2) of the estimator: both poles of (I - l C) A at p = exp(-omega_v*Ts).
 
@@ -97,7 +108,7 @@ def paper_observer_step(C, E, y, y_dot, dv, F2, Ts):
     """
     e_1 = y - E["y_hat"]
     d_y_hat = Ts * y_dot + Ts * C["L1"] * phi1(C["L1"] * Ts) * e_1
-    forcing = E["K_a_hat"] * dv / Ts - F2 + C["L2"] * e_1
+    forcing = E["K_a_hat"] * dv * reciprocal(Ts) - F2 + C["L2"] * e_1
     d_tau_hat = Ts * phi1(C["K_pr"] * Ts) * (forcing - C["K_pr"] * E["tau_hat"])
     return d_y_hat, d_tau_hat
 
@@ -110,6 +121,7 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
     """
     observer = observer or paper_observer_step
     Ts = C["Ts"]
+    inv_Ts = reciprocal(Ts)
     y_m = meas[0]
     E = {k: closed_loop.effective(X, k) for k in closed_loop.SPLIT}
     E.update(v=X["v"], primed=X["primed"])
@@ -126,9 +138,9 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
         E["tau_hat"] = E["tau_hat"] + tau_hat_inc
     s = closed_loop._controller_core(C, E, y_m, y_dot_est, ref[0], ref[1], ref[2])
     d_tau_pd = ca.if_else(first, 0, closed_loop.tau_pd_increment(C, X, est, ref, E["theta_p_hat"]))
-    t_pd_dot = d_tau_pd / Ts
+    t_pd_dot = d_tau_pd * inv_Ts
     g_b = tau_pe_gain(C["k_b"], E["mu_hat"], E["K_a_hat"], Ts)
-    v_dot_nn = compensator.v_dot_before_network(E["mu_hat"], g_b / Ts, s["tau_pe"], t_pd_dot, s["r_p"])
+    v_dot_nn = compensator.v_dot_before_network(E["mu_hat"], g_b * inv_Ts, s["tau_pe"], t_pd_dot, s["r_p"])
     Theta, F2 = closed_loop._network(C, E, V_2, n_jump, s["tau_pd"], v_dot_nn)
     # (39) over the sample: tau_pd' as its exact increment, k_b*tau_pe with the exact gain
     dv_cmd = E["mu_hat"] * (d_tau_pd + g_b * s["tau_pe"] + Ts * (F2 + s["r_p"]))
@@ -143,6 +155,6 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
                                       y_m if observer_kind == "plant-model" else None)
     Xn.update(v=v_next, v_acc=v_acc, v_res=v_res, y_prev=y_m, y_dot_prev=y_dot_est, ref_prev=ref,
               primed=ca.SX(1), y_est=y_est, y_dot_est=y_dot_est)
-    sig = dict(s, v=v_next, v_dot=(v_next - X["v"]) / Ts, F2_hat=F2, saturated=saturated, Theta=Theta,
+    sig = dict(s, v=v_next, v_dot=(v_next - X["v"]) * inv_Ts, F2_hat=F2, saturated=saturated, Theta=Theta,
                y_dot_est=y_dot_est)
     return Xn, sig

@@ -360,7 +360,7 @@ def test_generated_tanhf_error_bound_exhaustive(tanh_exe):
 
 @pytest.mark.parametrize("prec", ["float", "double"])
 def test_step_rejects_exactly_the_nonfinite_inputs(tree, prec):
-    """The step tests its five inputs at once (the sum of x*0): NaN, +Inf or -Inf in any one
+    """The step tests its five inputs at once (a product from 0): NaN, +Inf or -Inf in any one
     position is rejected with the instance byte for byte unchanged; the extreme finite values
     (+-max, +-0, the smallest subnormal) in every position pass that test."""
     need(host.CC)

@@ -81,28 +81,35 @@ def test_hoisted_firmware_is_bit_identical(name, tmp_path):
         libs = {h: loader.open_host(d, prec) for h, d in dirs.items()}
         assert libs[True][0].nc > 0 and libs[False][0].nc == 0
         # raw kernel: random states, inputs and parameters (the parameters enter the hoisted values)
-        for _ in range(300):
+        vectors = []
+        for i in range(300):
             x = x0 * (1 + 0.5 * rng.standard_normal(x0.size)) + 1e-3 * rng.standard_normal(x0.size)
             x[primed] = 1.0  # past the first sample, whose branch is another (the API run covers it)
-            meas, ref = rng.standard_normal(2) * [10.0, 1e3], rng.standard_normal(3) * [10.0, 1e2, 1e4]
+            # every other vector small: most large ones saturate the command, which freezes the
+            # adaptation and hides what only it reads (1/Ts of the rates, for one)
+            scale = 1.0 if i % 2 else 1e-4
+            meas, ref = rng.standard_normal(2) * [10.0, 1e3] * scale, rng.standard_normal(3) * [10.0, 1e2, 1e4] * scale
             p = p0 * np.exp(0.3 * rng.standard_normal(p0.size))
             a, b = (_kernel(libs[h][0], x, meas, ref, p) for h in (True, False))
             assert a == b
-        # negative control: every precomputed value is read (doubled, each moves an output),
-        # and one ulp off moves one too: the comparison above sees them
+            vectors.append((x, meas, ref, p))
+        # negative control: every precomputed value is read (doubled, each moves an output on
+        # one of the last 20 random vectors: a value read only past a branch moves none on
+        # some), and one ulp off moves one too: the comparison above sees them
         lib = libs[True][0]
-        ins = [lib.arr(a) for a in (x, meas, ref, p)]  # the last random vector
-        c = np.zeros(lib.nc, dtype=lib.np)
-        lib._precompute(ins[3][1], c.ctypes.data_as(ctypes.POINTER(lib.ct)))
-        moved, ulp = [], []
-        for i in range(lib.nc):
-            cn = c.copy()
-            cn[i] = cn[i] * lib.np(2)
-            moved.append(_raw(lib, ins, cn) != _raw(lib, ins, c))
-            cn[i] = np.nextafter(c[i], lib.np(np.inf))
-            ulp.append(_raw(lib, ins, cn) != _raw(lib, ins, c))
+        moved, ulp = [False] * lib.nc, [False] * lib.nc
+        for x, meas, ref, p in vectors[-20:]:
+            ins = [lib.arr(a) for a in (x, meas, ref, p)]
+            c = np.zeros(lib.nc, dtype=lib.np)
+            lib._precompute(ins[3][1], c.ctypes.data_as(ctypes.POINTER(lib.ct)))
+            for i in range(lib.nc):
+                cn = c.copy()
+                cn[i] = cn[i] * lib.np(2)
+                moved[i] |= _raw(lib, ins, cn) != _raw(lib, ins, c)
+                cn[i] = np.nextafter(c[i], lib.np(np.inf))
+                ulp[i] |= _raw(lib, ins, cn) != _raw(lib, ins, c)
+            assert _raw(lib, ins, c) == _kernel(libs[False][0], x, meas, ref, p)
         assert all(moved) and any(ulp), (moved, ulp)
-        assert _raw(lib, ins, c) == _kernel(libs[False][0], x, meas, ref, p)
         # the API: init computes the values once, every step reads them; 2000 steps in lockstep
         A, B = libs[True][1](), libs[False][1]()
         P = libs[True][0].params(p0, x0)
@@ -125,3 +132,40 @@ def test_paper_formulation_has_nothing_to_hoist():
     assert tape.hoisted_count(kf) == 0
     files = g.render(cfg)
     assert b"arg[4]" not in files["c/piezo_ctrl_f32.c"] and b" c[" not in files["c/piezo_ctrl.h"]
+
+
+def test_result_check_is_nan_exactly_when_an_output_is_not_finite(tmp_path):
+    """The kernel's check (z *= r over the computed outputs, from z = 0): 1 exactly when some
+    computed output is NaN or +-Inf, in any position; 0 for the extreme finite outputs (+-max,
+    whose product with anything but 0 would overflow, +-0, the smallest subnormal) in every
+    position. Outputs are x_i*2 (computed and exact) so every one is checked."""
+    if not host.have(host.CC):
+        pytest.skip(f"{host.CC} not on PATH (Debian package: gcc)")
+    n = 4
+    x = ca.SX.sym("x", n)
+    f = ca.Function("f", [x], [ca.vertcat(*[x[i] * 2 for i in range(n)])])
+    body = tape.tape_c_body(f, finite_check=True)
+    assert body.count("z*=") == n and "z+=" not in body
+    src = tmp_path / "check.c"
+    src.write_text("typedef double casadi_real;\ntypedef long long casadi_int;\n"
+                   "int check(const casadi_real** arg, casadi_real** res);\n"
+                   "int check(const casadi_real** arg, casadi_real** res) {\n" + body +
+                   "\n  return z<=0. ? 0 : 1;\n}\n")
+    lib = ctypes.CDLL(str(host.build([src], "tape_check", "double", shared=True)))
+    D = ctypes.POINTER(ctypes.c_double)
+
+    def run(v):
+        xin, out = np.ascontiguousarray(v, dtype=float), np.zeros(n)
+        return lib.check((D * 1)(xin.ctypes.data_as(D)), (D * 1)(out.ctypes.data_as(D)))
+
+    big = np.finfo(float).max / 2  # its output is the largest finite double
+    for pos in range(n):
+        for bad in (np.nan, np.inf, -np.inf, np.finfo(float).max):  # the last overflows in the kernel
+            v = np.full(n, 0.5)
+            v[pos] = bad
+            assert run(v) == 1, (pos, bad)
+        for good in (big, -big, 0.0, -0.0, np.finfo(float).smallest_subnormal):
+            v = np.full(n, -big)
+            v[pos] = good
+            assert run(v) == 0, (pos, good)
+    assert run(np.full(n, big)) == 0 and run(np.array([big, -big, np.inf, big])) == 1

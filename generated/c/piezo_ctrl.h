@@ -42,9 +42,10 @@
  *   *out is not written. On an error hold the previous command (out->v of the
  *   last successful step).
  *   What the result check covers: each computed element of the next state and
- *   the outputs v and tau_pd adds r*0 to a sum (r*0 is NaN iff r is NaN or +-Inf,
- *   else +-0: IEEE arithmetic, which is why the code must never be built with
- *   -ffast-math), and the kernel returns 1 if the sum is NaN. Elements copied
+ *   the outputs v and tau_pd multiplies a product that starts at 0 (it stays +-0
+ *   while every factor is finite and is NaN from the first NaN or +-Inf on: IEEE
+ *   arithmetic, which is why the code must never be built with -ffast-math), and
+ *   the kernel returns 1 if the product is NaN. Elements copied
  *   from inputs (the measurement and reference memory) or constants are finite
  *   already. Intermediates are not checked: an Inf or NaN that a comparison, a
  *   select (the amplifier clip, the projection clip, min/max written as
