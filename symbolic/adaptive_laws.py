@@ -14,6 +14,12 @@ the e-modification sign is minus (paper-notes point 2).
 -(1/gamma)*K_a_tilde*K_a_hat' cancels with the law above. The printed extra
 "+ v'*tau_pe" in (43) stands in for the unmeasured e_2 and is not derivable;
 it is not implemented (the e_2 gap, paper-notes point 8, docs/verification.md).
+
+(42) in the sampled formulation is driven over the loop's band: tau_pe and S each pass two
+cascaded first-order low-passes at the tracking corner lambda_p of (20), and the rate is
+eta*[tau_pe]_band*[S]_band. Unfiltered, the sum of tau_pe*S over the samples is the sensor
+noise's dither on the hysteresis' minor loops (slope b_bar), not the reference's branch
+(docs/equations.md, "The band of (42)").
 """
 import casadi as ca
 
@@ -33,6 +39,25 @@ def W_hat_rate(Theta, W_hat, tau_pe, Gamma, k_p1):
 def mu_hat_raw_rate(tau_pe, S, eta):
     """Unprojected rate of (42)."""
     return eta * tau_pe * S
+
+
+#: the sampled formulation's firmware state for the band of (42): two stages per factor
+MU_BAND_FIELDS = (("tau_pe_band", 2), ("S_band", 2))
+
+
+def band_gain(lambda_p, Ts):
+    """1 - e^{-lambda_p*Ts}: one exact step of a first-order low-pass at lambda_p (expm1)."""
+    return -ca.expm1(-lambda_p * Ts)
+
+
+def band_stages(x, u, g):
+    """[x1, x2] after one sample of two cascaded first-order stages driven by u (gain g each).
+
+    Each stage is the exact step for u held over the sample, a convex combination for
+    g in (0, 1]; x2 is u low-passed at second order, the factor that drives (42).
+    """
+    x1 = x[0] + g * (u - x[0])
+    return ca.vertcat(x1, x[1] + g * (x1 - x[1]))
 
 
 def K_a_hat_raw_rate(tau_pe, S, mu_hat, gamma):

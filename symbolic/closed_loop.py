@@ -222,6 +222,8 @@ def estimate_updates(C, X, E, s, Theta, S, adapt, d_y_hat, d_tau_hat, y_hat_set=
     y_hat, tau_hat by their increments and W_hat (41) by its Euler step, with compensated
     accumulation; theta_p_hat (45), mu_hat (42), K_a_hat (43) by the projected step
     (proj_step_split). adapt = 0 freezes the compensator's adaptation on a saturated sample.
+    A state with the band fields (adaptive_laws.MU_BAND_FIELDS: the sampled formulation)
+    drives (42) with tau_pe and S low-passed at lambda_p; the band filters run every sample.
     y_hat_set: y_hat set to this value instead (the plant-model observer, whose output
     estimate is the measurement). Returns the dict of new states, theta_p_hat_inc included.
     """
@@ -231,9 +233,15 @@ def estimate_updates(C, X, E, s, Theta, S, adapt, d_y_hat, d_tau_hat, y_hat_set=
         Xn[name], Xn[name + "_res"] = accumulate(X[name], X[name + "_res"], inc)
     if y_hat_set is not None:
         Xn["y_hat"], Xn["y_hat_res"] = y_hat_set, ca.SX(0)
+    tau_pe_mu, S_mu = s["tau_pe"], S
+    if "tau_pe_band" in X:  # the sampled formulation: (42) over the loop's band (adaptive_laws)
+        g = laws.band_gain(C["lambda_p"], Ts)
+        Xn["tau_pe_band"] = laws.band_stages(X["tau_pe_band"], s["tau_pe"], g)
+        Xn["S_band"] = laws.band_stages(X["S_band"], S, g)
+        tau_pe_mu, S_mu = Xn["tau_pe_band"][1], Xn["S_band"][1]
     projected = (
         ("theta_p_hat", laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]), "theta_p_min", "theta_p_max"),
-        ("mu_hat", adapt * laws.mu_hat_raw_rate(s["tau_pe"], S, C["eta"]), "mu_min", "mu_max"),
+        ("mu_hat", adapt * laws.mu_hat_raw_rate(tau_pe_mu, S_mu, C["eta"]), "mu_min", "mu_max"),
         ("K_a_hat", adapt * laws.K_a_hat_raw_rate(s["tau_pe"], S, E["mu_hat"], C["gamma"]),
          "K_a_hat_min", "K_a_hat_max"))
     for name, rho, lo, hi in projected:

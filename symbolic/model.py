@@ -80,7 +80,8 @@ def _memory_fields():
 def controller_state_layout(n_theta, discrete, effective=False, form="paper"):
     """x_ctrl (firmware: split accumulators + memory), x_ctrl_eff (same without the
     accumulator residuals: what the state means in exact arithmetic), x_ctrl_ct.
-    The sampled formulation's firmware state adds its velocity estimator."""
+    The sampled formulation's firmware state adds its velocity estimator and the band
+    filters of (42) (adaptive_laws.MU_BAND_FIELDS)."""
     name = "x_ctrl_ct" if not discrete else ("x_ctrl_eff" if effective else "x_ctrl")
     L = Layout(name)
     for f, n in _split_sizes(n_theta).items():
@@ -94,7 +95,7 @@ def controller_state_layout(n_theta, discrete, effective=False, form="paper"):
         for f, n in _memory_fields():
             L.add(f, n)
     if discrete and form == "sampled":
-        for f, n in sampled.ESTIMATOR_FIELDS:
+        for f, n in sampled.ESTIMATOR_FIELDS + laws.MU_BAND_FIELDS:
             L.add(f, n)
     return L
 
@@ -127,7 +128,8 @@ class Model:
                     W_hat=np.full(self.n_theta, ini["W_hat"]), mu_hat=ini["mu_hat"],
                     K_a_hat=ini["K_a_hat"], v=ini["v"], v_acc=ini["v"], v_res=0.0, primed=0.0,
                     y_prev=0.0, y_dot_prev=0.0, ref_prev=np.zeros(3), theta_p_hat_inc=np.zeros(3),
-                    y=ini["y"], y_dot=ini["y_dot"], tau_pr=ini["tau_pr"], y_est=0.0, y_dot_est=0.0)
+                    y=ini["y"], y_dot=ini["y_dot"], tau_pr=ini["tau_pr"], y_est=0.0, y_dot_est=0.0,
+                    tau_pe_band=np.zeros(2), S_band=np.zeros(2))
         vals.update({f + "_res": np.zeros(n) for f, n in _split_sizes(self.n_theta).items()})
         vals.update(_plays_x0(self.cfg))
         return L.pack({k: vals[k] for k, _ in L.fields})

@@ -54,10 +54,12 @@ def test_tau_pe_gain_is_the_exact_mode(x):
 
 
 def test_paper_layouts_unchanged_and_sampled_adds_the_estimator():
+    """The sampled firmware state adds the velocity estimator and the band filters of (42)."""
+    from piezoctl.symbolic.adaptive_laws import MU_BAND_FIELDS
     paper = piezoctl.build_model(load_config())
     samp = piezoctl.build_model(_sampled_cfg())
     fp, fs = paper.layouts["x_ctrl"].fields, samp.layouts["x_ctrl"].fields
-    assert fs[:len(fp)] == fp and fs[len(fp):] == list(sf.ESTIMATOR_FIELDS)
+    assert fs[:len(fp)] == fp and fs[len(fp):] == list(sf.ESTIMATOR_FIELDS + MU_BAND_FIELDS)
     pp, ps = [f for f, _ in paper.layouts["p_ctrl"].fields], [f for f, _ in samp.layouts["p_ctrl"].fields]
     assert [f for f in ps if f not in pp] == list(sf.PARAM_FIELDS)
     assert "omega_v" not in pp

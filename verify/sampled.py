@@ -42,14 +42,15 @@ import casadi as ca
 import numpy as np
 
 import piezoctl
+from piezoctl.symbolic.adaptive_laws import MU_BAND_FIELDS
 from . import linear
 
 TS_LO, TS_HI = 1e-8, 1e-2
 SCAN_PER_DECADE = 4
 BISECT_RTOL = 1e-3
 #: firmware-state fields that are not loop states: the frozen adaptation, its last
-#: increment, and the constant "primed"
-NOT_LOOP = linear.ADAPT + ("theta_p_hat_inc", "primed")
+#: increment, the constant "primed", and the band filters of (42), which feed only mu_hat
+NOT_LOOP = linear.ADAPT + ("theta_p_hat_inc", "primed") + tuple(f for f, _ in MU_BAND_FIELDS)
 
 
 def loop_fields(layout):
@@ -120,7 +121,7 @@ class SampledLoop:
         refp = linear.reference_at(M, t - Ts)
         xpp = linear.ideal_plant_state(M, refp)
         c.update(y_prev=xpp[0], y_dot_prev=xpp[1], ref_prev=refp[:3], theta_p_hat_inc=np.zeros(3), primed=1.0,
-                 y_est=xct[0], y_dot_est=xct[1])
+                 y_est=xct[0], y_dot_est=xct[1], **{f: np.zeros(n) for f, n in MU_BAND_FIELDS})
         z = np.concatenate([xct[:self.np_], LX.pack(c)])
         return z, ref[:3]
 
