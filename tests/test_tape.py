@@ -169,3 +169,33 @@ def test_result_check_is_nan_exactly_when_an_output_is_not_finite(tmp_path):
             v[pos] = good
             assert run(v) == 0, (pos, good)
     assert run(np.full(n, big)) == 0 and run(np.array([big, -big, np.inf, big])) == 1
+
+
+@pytest.mark.parametrize("observer", ["paper", "plant-model"])
+def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
+    """The sampled formulation's rates multiply the parameter-only 1/Ts (symbolic.sampled.
+    reciprocal), which the step reads precomputed: no division by Ts is left in the step with
+    the paper observer, and with the plant-model observer only the two of its tau_bar
+    (symbolic/plant_observer.py). CasADi rewrites x*(1/Ts) into x/Ts: a plain 1/Ts fails this."""
+    from piezoctl.config import copy_config
+    from piezoctl.symbolic import sampled
+
+    cfg = copy_config(piezoctl.load_config())
+    cfg["controller"]["formulation"] = "sampled"
+    cfg["target"]["sample_period"] = 5e-5
+    cfg["observer"]["kind"] = observer
+    M = piezoctl.build_model(cfg)
+    nodes, outs = tape._prepared(g.kernel_function(M, "controller_step", "k"))
+    ts = next(k for k, (op, _, extra) in enumerate(nodes) if op == ca.OP_INPUT
+              and tuple(extra) == (tape.PARAM_INPUT, M.layouts["p_ctrl"].index("Ts").start))
+    hoisted = set(tape.hoisted_nodes(nodes, outs))
+    live = tape._live(nodes, outs)
+    step_divs = [k for k in live if nodes[k][0] == ca.OP_DIV and nodes[k][1][1] == ts and k not in hoisted
+                 and not any(k in nodes[j][1] for j in hoisted)]
+    assert len(step_divs) == (0 if observer == "paper" else 2), step_divs
+    T = ca.SX.sym("T")
+    assert str(ca.SX.sym("x") * (1 / T)) == "(x/T)"  # the rewrite the helper avoids
+    f = ca.Function("r", [T], [sampled.reciprocal(T)])
+    for Ts in (1e-8, 2e-8, 1e-6, 5e-5, 1e-4, 3e-3):
+        assert float(f(Ts)) == 1 / Ts
+        assert np.float32(2) / (np.float32(2) * np.float32(Ts)) == np.float32(1) / np.float32(Ts)
