@@ -14,8 +14,9 @@ campaign.substeps.
    with --callgrind, instructions per sample of both drivers under valgrind's callgrind
    (the difference of a 6000- and a 2000-sample run of the worker process): the case
    library's C (all of it called through ctypes) with the libm it calls, split into the
-   plant step, the firmware step, reference + sensor and the driver's own loop, and
-   numpy's noise draws beside it;
+   plant step, the firmware step, reference + sensor and the driver's own loop with its
+   noise and jitter draws, and those draws alone beside it (campaign_draws: the same
+   generator, the same draws per sample);
 2. the plant's integration error at campaign.substeps against the fine reference
    (piezoctl.campaign.accuracy), and its tolerance;
 3. the campaign on the local process pool: N cases at the baseline's substeps and at the
@@ -45,7 +46,7 @@ import time
 from pathlib import Path
 
 import piezoctl
-from piezoctl.campaign import engine, native
+from piezoctl.campaign import draws, engine, native
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -114,39 +115,50 @@ from piezoctl.campaign import native
 spec, params, row = pickle.load(open(sys.argv[1], "rb"))
 native.simulate_case(spec, params, row)
 """
+#: under callgrind: n samples' draws of a case's stream, as the driver's loop draws them
+_CALLGRIND_DRAWS = """
+import pickle, sys
+from piezoctl.campaign import native
+spec, key, jitter, n = pickle.load(open(sys.argv[1], "rb"))
+native.draws(spec, key, jitter, n)
+"""
 #: the callees of campaign_advance the instruction count is split into (inclusive)
 _PARTS = dict(plant="campaign_plant_step|piezo_plant_step_f64", firmware="piezo_ctrl_step_f(32|64)",
               io="campaign_io")
 
 
+def _run_callgrind(child, job_args, tmp, tag):
+    job, out = Path(tmp) / f"{tag}.pkl", Path(tmp) / f"{tag}.out"
+    job.write_bytes(pickle.dumps(job_args))
+    subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", sys.executable, "-c",
+                    child, str(job)], check=True, capture_output=True)
+    return out
+
+
+def _inclusive(out):
+    """{function: inclusive instructions} of callgrind output *out*."""
+    text = subprocess.run(["callgrind_annotate", "--inclusive=yes", "--threshold=100", str(out)], check=True,
+                          capture_output=True, text=True).stdout
+    res = {}
+    for line in text.splitlines():
+        m = re.match(r"\s*([\d,]+)\s+\(\s*[\d.]+%\)\s+\S*:(\S+)", line)
+        if m:
+            res.setdefault(m.group(2), int(m.group(1).replace(",", "")))
+    return res
+
+
 def _callgrind(spec, params, row, n, tmp):
     row = dict(row, period_start=[0, n])
-    job, out = Path(tmp) / f"case{n}.pkl", Path(tmp) / f"cg{n}.out"
-    job.write_bytes(pickle.dumps((spec, params, row)))
-    subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out}", sys.executable, "-c",
-                    _CALLGRIND_CHILD, str(job)], check=True, capture_output=True)
-    def annotate(*flags):
-        return subprocess.run(["callgrind_annotate", *flags, "--threshold=100", str(out)], check=True,
-                              capture_output=True, text=True).stdout.splitlines()
-
-    line_re = re.compile(r"\s*([\d,]+)\s+\(\s*[\d.]+%\)\s+\S*:(\S+)(?:\s+\[(\S+)\])?")
-    inclusive, by_object = {}, {}
-    for line in annotate("--inclusive=yes"):
-        m = line_re.match(line)
-        if m:
-            inclusive.setdefault(m.group(2), int(m.group(1).replace(",", "")))
-    for line in annotate():
-        m = line_re.match(line)
-        if m and m.group(3):
-            obj = Path(m.group(3)).name
-            by_object[obj] = by_object.get(obj, 0) + int(m.group(1).replace(",", ""))
+    inclusive = _inclusive(_run_callgrind(_CALLGRIND_CHILD, (spec, params, row), tmp, f"case{n}"))
     parts = {p: sum(v for k, v in inclusive.items() if re.fullmatch(pat, k)) for p, pat in _PARTS.items()}
     # the C of the case: everything called through ctypes (callgrind books the driver's
-    # own loop to libffi's trampoline, which jumps into it); the noise draws: numpy's
-    # generator modules
+    # own loop to libffi's trampoline, which jumps into it)
     parts["c"] = inclusive["ffi_call"]
-    parts["noise"] = sum(v for k, v in by_object.items() if k.startswith(("_generator", "_pcg64", "bit_generator",
-                                                                          "_common")))
+    # the draws, alone: the same stream drawn by campaign_draws (its loop stores them too),
+    # the only C of that child called through ctypes besides a constant getter
+    key = draws.noise_key(row["seed"], row["id"])
+    parts["noise"] = _inclusive(_run_callgrind(_CALLGRIND_DRAWS, (spec, key, row["jitter"], n), tmp,
+                                               f"draws{n}"))["ffi_call"]
     return parts
 
 
@@ -162,7 +174,7 @@ def instructions(cfg, model):
             native.load(spec)  # built here, outside valgrind
             hi, lo = (_callgrind(spec, params, row, m, tmp) for m in (6000, 2000))
             per = {p: (hi[p] - lo[p]) / 4000 for p in hi}
-            per["driver"] = per["c"] - per["plant"] - per["firmware"] - per["io"]  # its loop and bookkeeping
+            per["driver"] = per["c"] - per["plant"] - per["firmware"] - per["io"]  # its loop, bookkeeping, draws
             res[k] = per
     return res
 
@@ -225,8 +237,8 @@ def main(argv=None):
         res["instructions_per_sample"] = ins = instructions(cfg, model)
         for k, d in ins.items():
             print(f"   instructions per sample, {k} ({counts[k]} substeps): C {d['c']:.0f} = plant {d['plant']:.0f} + "
-                  f"firmware {d['firmware']:.0f} + reference/sensor {d['io']:.0f} + driver {d['driver']:.0f}; "
-                  f"noise draws (numpy) {d['noise']:.0f}", flush=True)
+                  f"firmware {d['firmware']:.0f} + reference/sensor {d['io']:.0f} + driver {d['driver']:.0f} (of which "
+                  f"the noise and jitter draws {d['noise']:.0f})", flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="bench-campaign-"))
     try:
         duhem, _ = duhem_case(cfg, model)

@@ -150,6 +150,21 @@ def test_resume_skips_done_cases_and_extension_keeps_the_draws(first, cfg, model
     assert rows[:6] == _rows(out)
     man = table.read_manifest(d)
     assert len(man["runs"]) == len(runs) + 1 and man["runs"][-1]["cases"] == 2 and man["n"] == 8
+    # the resumed and extended table is a fresh run's, value for value
+    engine.run_campaign(cfg, 8, 3, tmp_path / "fresh", workers=2, progress=False, model=model, plots=False)
+    assert rows == _rows(tmp_path / "fresh")
+
+
+def test_a_campaign_of_another_format_is_a_mismatch(first, cfg, model, tmp_path):
+    """A directory whose manifest has another format (another table layout or another
+    random stream per case) is not resumed: its rows would not be this run's."""
+    import shutil
+    d = tmp_path / "c"
+    shutil.copytree(first[0], d)
+    man = table.read_manifest(d)
+    table.write_manifest(d, dict(man, format=table.FORMAT - 1))
+    with pytest.raises(piezoctl.config.ConfigError, match="format"):
+        engine.plan(cfg, 6, 3, d, model=model)
 
 
 @pytest.mark.parametrize("flag, change", [("--seed", dict(seed=4)), ("--config", dict(ref=2.0))])

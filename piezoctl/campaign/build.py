@@ -90,10 +90,12 @@ def io_function(M, y_dot_source):
 def _io_files(M, y_dot_source):
     fun = io_function(M, y_dot_source)
     body, ws = _emit(fun)
+    nw = 1 if y_dot_source == "differenced" else 2  # a differenced y' takes no noise of its own
     c = ('#include <math.h>\n\n#include "campaign_io.h"\n\n#define casadi_real double\n'
          '#define CASADI_SYMBOL_EXPORT\n\n' + body)
     h = ("#ifndef CAMPAIGN_IO_H\n#define CAMPAIGN_IO_H\n#define casadi_int int\n"
          f"#define CAMPAIGN_IO_SZ_IW {ws['sz_iw']}\n#define CAMPAIGN_IO_SZ_W {ws['sz_w']}\n"
+         f"#define CAMPAIGN_IO_NW {nw}\n"
          "int campaign_io(const double **arg, double **res, casadi_int *iw, double *w, int mem);\n"
          "int campaign_io_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w);\n"
          "int campaign_io_casadi_int_size(void);\nint campaign_io_casadi_real_size(void);\n"
@@ -109,7 +111,8 @@ def _duhem_plant_header():
 
 def _driver_files():
     pkg = resources.files("piezoctl.campaign")
-    return {n: pkg.joinpath(n).read_text(encoding="utf-8") for n in ("driver.c", "campaign_driver.h")}
+    return {n: pkg.joinpath(n).read_text(encoding="utf-8") for n in ("driver.c", "campaign_driver.h",
+                                                                      "campaign_noise.h")}
 
 
 def generated_tree(cfg, render=None):

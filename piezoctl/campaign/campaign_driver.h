@@ -6,6 +6,8 @@
 #ifndef CAMPAIGN_DRIVER_H
 #define CAMPAIGN_DRIVER_H
 
+#include <stdint.h>
+
 #include "piezo_ctrl.h"
 
 /* largest plant state the driver holds (Prandtl-Ishlinskii keeps one state per operator) */
@@ -20,11 +22,11 @@ typedef struct {
     const double *sensor;      /* campaign_io sensor parameters */
     const double *p_plant;     /* plant parameters (campaign_plant.h layout) */
     const double *x_plant0;    /* initial plant state */
-    const double *w;           /* this chunk's standard normal draws, 2 per sample (y, y') */
-    const double *jitter;      /* this chunk's relative interval deviations, or NULL */
+    const uint64_t *noise_key; /* 4 words: the state the case's draws start from (campaign_noise.h) */
+    double jitter;             /* largest relative deviation of an interval from Ts (0: none) */
     long n_periods;            /* reference periods measured */
     const long *period_start;  /* n_periods + 1 sample indices: period j is [start[j], start[j+1]) */
-    double *trace;             /* NULL, or this chunk's t, y, e_p, applied v, 4 per sample */
+    double *trace;             /* NULL, or this chunk's t, y, e_p, applied v, measured y: 5 per sample */
 } campaign_case;
 
 typedef struct {
@@ -47,5 +49,9 @@ int campaign_params_size(void);
 int campaign_plant_nx(void);
 int campaign_case_size(void);
 int campaign_result_size(void);
+int campaign_noise_channels(void);
+void campaign_draws(const uint64_t key[4], double jitter, long n, double *w, double *u);
+void campaign_noise_words(const uint64_t key[4], long n, uint64_t *out);
+void campaign_noise_table(uint64_t *k, double *w, double *f);
 
 #endif /* CAMPAIGN_DRIVER_H */

@@ -165,3 +165,9 @@ def parameter_columns(spec, cfg) -> tuple:
 def noise_seed(seed, case_id):
     """The case's own stream: independent of which worker runs it, and of N."""
     return np.random.SeedSequence(entropy=int(seed), spawn_key=(int(case_id),))
+
+
+def noise_key(seed, case_id):
+    """The 4 words the driver's generator starts from (campaign_noise.h): the case's
+    SeedSequence state."""
+    return noise_seed(seed, case_id).generate_state(4, np.uint64)

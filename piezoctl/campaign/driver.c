@@ -11,6 +11,8 @@
  * simulator's sensor model). The driver only sequences them and measures.
  *
  * Per sample k (firmware time k*Ts; true time t_k = sum of the jittered intervals):
+ *   draws: the sensor noise w_k and the interval's jitter, from the case's own stream
+ *          (campaign_noise.h: drawn here, in sample order, so no chunk size matters)
  *   io:    ref = y_d(k*Ts), meas = sensor(plant state, noise w_k, previous measured y)
  *   error: e_k = y_d(k*Ts) - y(t_k) (true position, every sample)
  *   ctrl:  out = piezo_ctrl_step(meas, ref); a negative status is a rejection:
@@ -22,6 +24,7 @@
 
 #include "campaign_driver.h"
 #include "campaign_io.h"
+#include "campaign_noise.h"
 #include "campaign_plant.h"
 
 #if CAMPAIGN_PLANT_NX > CAMPAIGN_NXP_MAX
@@ -50,6 +53,7 @@ int campaign_params_size(void) { return (int)sizeof(ctrl_params); }
 int campaign_plant_nx(void) { return CAMPAIGN_PLANT_NX; }
 int campaign_case_size(void) { return (int)sizeof(campaign_case); }
 int campaign_result_size(void) { return (int)sizeof(campaign_result); }
+int campaign_noise_channels(void) { return CAMPAIGN_IO_NW; }
 
 /* 1 if any projected estimate sits on a bound of its box (the projection is acting). */
 static int on_projection_bound(const ctrl_real *x, const ctrl_params *P)
@@ -72,42 +76,23 @@ static int plant_ok(const double *xp, double y_limit)
     return fabs(xp[0]) <= y_limit;
 }
 
-/* campaign_io: (k, x_plant, w, y_prev, sensor, ref_params) -> (meas, y_m, ref) */
-static void io(double k, const double *xp, const double *w, double y_prev, const campaign_case *c,
-               double meas[2], double *y_m, double ref[3])
+/* The next sample's draws: the sensor's standard normals (CAMPAIGN_IO_NW of them: 1 when
+ * y' is differenced from y), then, when the case has jitter, the uniform u of its interval
+ * Ts (1 + jitter (2u - 1)) (without jitter u = 1/2: the interval is Ts exactly). */
+static double draw(campaign_rng *g, const campaign_zig *z, double w[2], double jitter)
 {
-    const double *arg[6];
-    double *res[3];
-    casadi_int iw[CAMPAIGN_IO_SZ_IW + 1];
-    double work[CAMPAIGN_IO_SZ_W + 1];
-    double refp[3];
-    refp[0] = c->amplitude;
-    refp[1] = c->frequency_hz;
-    refp[2] = c->Ts;
-    arg[0] = &k;
-    arg[1] = xp;
-    arg[2] = w;
-    arg[3] = &y_prev;
-    arg[4] = c->sensor;
-    arg[5] = refp;
-    res[0] = meas;
-    res[1] = y_m;
-    res[2] = ref;
-    (void)campaign_io(arg, res, iw, work, 0);
-}
-
-static void accumulate(campaign_result *r, const campaign_case *c, long k, double e, long *period)
-{
-    double a = fabs(e);
-    while (*period < c->n_periods && k >= c->period_start[*period + 1]) ++*period;
-    if (*period >= c->n_periods || k < c->period_start[*period]) return;
-    r->sum_sq[*period] += e * e;
-    if (a > r->max_abs_e[*period]) r->max_abs_e[*period] = a;
+    w[0] = rng_normal(g, z);
+#if CAMPAIGN_IO_NW > 1
+    w[1] = rng_normal(g, z);
+#endif
+    return jitter > 0.0 ? rng_uniform(g) : 0.5;
 }
 
 /* Everything that carries over from one chunk of samples to the next. */
 typedef struct {
     ctrl_instance S;
+    campaign_rng rng;
+    campaign_zig zig;
     double xp[CAMPAIGN_NXP_MAX];
     double y_prev, v_prev, t;
     long k, period;
@@ -116,7 +101,7 @@ typedef struct {
 
 int campaign_state_size(void) { return (int)sizeof(campaign_state); }
 
-/* Initialise the controller from *params and the plant from the case; clear the record. */
+/* Initialise the controller from *params, the plant and the draws from the case; clear the record. */
 int campaign_begin(void *state, const campaign_case *c, const void *params, campaign_result *r)
 {
     campaign_state *s = (campaign_state *)state;
@@ -135,6 +120,8 @@ int campaign_begin(void *state, const campaign_case *c, const void *params, camp
         r->max_abs_e[i] = 0.0;
     }
     st = CTRL_INIT(&s->S, P);
+    rng_seed(&s->rng, c->noise_key);
+    zig_init(&s->zig);
     for (i = 0; i < CAMPAIGN_PLANT_NX; ++i) s->xp[i] = c->x_plant0[i];
     s->y_prev = 0.0;
     s->v_prev = (double)P->init.v;
@@ -145,28 +132,70 @@ int campaign_begin(void *state, const campaign_case *c, const void *params, camp
     return st;
 }
 
-/* The next n samples (c->w, c->jitter and c->trace hold this chunk's entries); returns the
- * samples done (fewer than n once the run has diverged). */
+/* The next n samples (c->trace, if set, holds this chunk's entries); returns the samples
+ * done (fewer than n once the run has diverged or ended). */
 long campaign_advance(void *state, const campaign_case *c, const void *params, campaign_result *r, long n)
 {
     campaign_state *s = (campaign_state *)state;
     const ctrl_params *P = (const ctrl_params *)params;
+    const long n_periods = c->n_periods, *start = c->period_start;
+    double *trace = c->trace;
     ctrl_out out;
-    double xn[CAMPAIGN_NXP_MAX], meas[2], ref[3], y_m;
+    double xn[CAMPAIGN_NXP_MAX], meas[2], ref[3], y_m, kd, w[2] = {0.0, 0.0}, refp[3];
+    double y_prev = s->y_prev, v_prev = s->v_prev, t = s->t, max_v = r->max_abs_v;
+    double sq = 0.0, mx = 0.0;  /* the running period's sums, flushed to r when it ends */
+    long k = s->k, period = s->period, j, rejections = r->rejections;
+    long saturated = r->saturated_samples, projected = r->projection_samples;
+    casadi_int iw[CAMPAIGN_IO_SZ_IW + 1];
+    double work[CAMPAIGN_IO_SZ_W + 1];
+    const double *arg[6];
+    double *res[3];
     ctrl_real meas_c[2], ref_c[3];
-    long j;
     int i, st;
 
-    for (j = 0; j < n && !s->stopped && s->k < c->n_steps; ++j, ++s->k) {
-        const double h = c->Ts * (1.0 + (c->jitter ? c->jitter[j] : 0.0));
-        io((double)s->k, s->xp, c->w + 2 * j, s->y_prev, c, meas, &y_m, ref);
-        s->y_prev = y_m;
-        accumulate(r, c, s->k, ref[0] - s->xp[0], &s->period);
-        if (c->trace) {
-            c->trace[4 * j] = s->t;
-            c->trace[4 * j + 1] = s->xp[0];
-            c->trace[4 * j + 2] = ref[0] - s->xp[0];
-            c->trace[4 * j + 3] = s->v_prev;
+    if (s->stopped) return 0;
+    refp[0] = c->amplitude;
+    refp[1] = c->frequency_hz;
+    refp[2] = c->Ts;
+    arg[0] = &kd;
+    arg[1] = s->xp;
+    arg[2] = w;
+    arg[3] = &y_prev;
+    arg[4] = c->sensor;
+    arg[5] = refp;
+    res[0] = meas;
+    res[1] = &y_m;
+    res[2] = ref;
+    while (period < n_periods && k >= start[period + 1]) ++period;
+    if (period < n_periods) {
+        sq = r->sum_sq[period];
+        mx = r->max_abs_e[period];
+    }
+    for (j = 0; j < n && k < c->n_steps; ++j, ++k) {
+        const double h = c->Ts * (1.0 + c->jitter * (2.0 * draw(&s->rng, &s->zig, w, c->jitter) - 1.0));
+        double e, a;
+        kd = (double)k;
+        (void)campaign_io(arg, res, iw, work, 0);
+        y_prev = y_m;
+        e = ref[0] - s->xp[0];
+        if (period < n_periods && k >= start[period + 1]) {
+            r->sum_sq[period] = sq;
+            r->max_abs_e[period] = mx;
+            while (period < n_periods && k >= start[period + 1]) ++period;
+            sq = period < n_periods ? r->sum_sq[period] : 0.0;
+            mx = period < n_periods ? r->max_abs_e[period] : 0.0;
+        }
+        if (period < n_periods && k >= start[period]) {
+            a = fabs(e);
+            sq += e * e;
+            if (a > mx) mx = a;
+        }
+        if (trace) {
+            trace[5 * j] = t;
+            trace[5 * j + 1] = s->xp[0];
+            trace[5 * j + 2] = e;
+            trace[5 * j + 3] = v_prev;
+            trace[5 * j + 4] = y_m;
         }
         meas_c[0] = (ctrl_real)meas[0];
         meas_c[1] = (ctrl_real)meas[1];
@@ -176,27 +205,81 @@ long campaign_advance(void *state, const campaign_case *c, const void *params, c
         st = CTRL_STEP(&s->S, meas_c, ref_c, &out);
         if (st == PIEZO_CTRL_OK) {
             const double v = (double)out.v;
-            if (fabs(v) > r->max_abs_v) r->max_abs_v = fabs(v);
-            r->saturated_samples += out.saturated ? 1 : 0;
-            r->projection_samples += on_projection_bound(CTRL_STATE(&s->S), P);
-            (void)campaign_plant_step(s->xp, s->v_prev, v, h, c->p_plant, xn);
-            s->v_prev = v;
+            if (fabs(v) > max_v) max_v = fabs(v);
+            saturated += out.saturated ? 1 : 0;
+            projected += on_projection_bound(CTRL_STATE(&s->S), P);
+            (void)campaign_plant_step(s->xp, v_prev, v, h, c->p_plant, xn);
+            v_prev = v;
         } else {
-            if (r->rejections == 0) r->first_rejection = st;
-            ++r->rejections;
-            (void)campaign_plant_step(s->xp, s->v_prev, s->v_prev, h, c->p_plant, xn);
+            if (rejections == 0) r->first_rejection = st;
+            ++rejections;
+            (void)campaign_plant_step(s->xp, v_prev, v_prev, h, c->p_plant, xn);
         }
         for (i = 0; i < CAMPAIGN_PLANT_NX; ++i) s->xp[i] = xn[i];
-        s->t += h;
-        r->steps = s->k + 1;
+        t += h;
         if (!plant_ok(s->xp, c->y_limit)) {
             r->diverged = 1;
-            r->t_diverged = s->t;
+            r->t_diverged = t;
             s->stopped = 1;
             ++j;
-            ++s->k;
+            ++k;
             break;
         }
     }
+    if (period < n_periods) {
+        r->sum_sq[period] = sq;
+        r->max_abs_e[period] = mx;
+    }
+    r->steps = k;
+    r->rejections = rejections;
+    r->saturated_samples = saturated;
+    r->projection_samples = projected;
+    r->max_abs_v = max_v;
+    s->y_prev = y_prev;
+    s->v_prev = v_prev;
+    s->t = t;
+    s->k = k;
+    s->period = period;
     return j;
+}
+
+/* n draws of the case's stream, in the loop's order: w[CAMPAIGN_IO_NW * i + c] the sensor
+ * normals of sample i, u[i] its jitter uniform in [0, 1) (when jitter > 0). The loop's
+ * draws, for the tests of their statistics. */
+void campaign_draws(const uint64_t key[4], double jitter, long n, double *w, double *u)
+{
+    campaign_rng g;
+    campaign_zig z;
+    double wi[2] = {0.0, 0.0};
+    long i;
+    int m;
+    rng_seed(&g, key);
+    zig_init(&z);
+    for (i = 0; i < n; ++i) {
+        const double ui = draw(&g, &z, wi, jitter);
+        for (m = 0; m < CAMPAIGN_IO_NW; ++m) w[CAMPAIGN_IO_NW * i + m] = wi[m];
+        if (jitter > 0.0) u[i] = ui;
+    }
+}
+
+/* The generator's first n words from *key*, and the ziggurat's layer table: what the tests
+ * check against the published algorithms (tests/test_campaign_noise.py). */
+void campaign_noise_words(const uint64_t key[4], long n, uint64_t *out)
+{
+    campaign_rng g;
+    long i;
+    rng_seed(&g, key);
+    for (i = 0; i < n; ++i) out[i] = rng_next(&g);
+}
+
+void campaign_noise_table(uint64_t *k, double *w, double *f)
+{
+    campaign_zig z;
+    int i;
+    zig_init(&z);
+    for (i = 0; i < ZIG_LAYERS; ++i) {
+        k[i] = z.k[i];
+        w[i] = z.w[i];
+        f[i] = z.f[i];
+    }
 }

@@ -26,8 +26,9 @@ from . import build, draws, native, table
 EXIT_OK, EXIT_FAIL, EXIT_INTERRUPTED = 0, 1, 130
 #: tasks per worker the todo list is split into (load balance against per-task overhead)
 TASKS_PER_WORKER = 8
-#: cases per task at most (a task's rows come back together)
-MAX_TASK_CASES = 16
+#: cases per task at most (a task's rows come back together; small, so the last tasks leave
+#: no worker idle for long)
+MAX_TASK_CASES = 4
 #: how long --scheduler ADDRESS may take to answer
 CONNECT_TIMEOUT = "10s"
 

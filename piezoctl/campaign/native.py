@@ -2,9 +2,9 @@
 
 This is the worker side: it imports numpy and ctypes only (no CasADi), compiles the
 library from its :class:`~piezoctl.campaign.build.BuildSpec` once per machine and
-process, and turns a case row into a result row. The per-sample loop is C; Python
-runs once per case (the noise and jitter draws, numpy's generator, and the metrics
-of the periods).
+process, and turns a case row into a result row. The per-sample loop is C, the noise
+and jitter draws included (campaign_noise.h, from the case's key: draws.noise_key);
+Python runs once per case (the metrics of the periods) and once per chunk of a trace.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from .draws import SENSOR, noise_seed
+from .draws import SENSOR, noise_key
 
 _P = ctypes.POINTER
 _D = _P(ctypes.c_double)
@@ -23,7 +23,8 @@ _D = _P(ctypes.c_double)
 class Case(ctypes.Structure):
     _fields_ = [("n_steps", ctypes.c_long), ("Ts", ctypes.c_double), ("amplitude", ctypes.c_double),
                 ("frequency_hz", ctypes.c_double), ("y_limit", ctypes.c_double), ("sensor", _D),
-                ("p_plant", _D), ("x_plant0", _D), ("w", _D), ("jitter", _D), ("n_periods", ctypes.c_long),
+                ("p_plant", _D), ("x_plant0", _D), ("noise_key", _P(ctypes.c_uint64)), ("jitter", ctypes.c_double),
+                ("n_periods", ctypes.c_long),
                 ("period_start", _P(ctypes.c_long)), ("trace", _D)]
 
 
@@ -35,9 +36,11 @@ class CaseResult(ctypes.Structure):
 
 
 _LIBS: dict = {}
-#: samples per call into the driver: bounds the noise, jitter (and trace) arrays of a case
-#: to a few MB whatever its length; one Python call per chunk, none per sample
+#: samples per call into the driver: bounds a case's trace array to a few MB whatever its
+#: length; one Python call per chunk, none per sample
 CHUNK = 1 << 18
+#: the trace's columns, per sample
+TRACE = ("t", "y", "e_p", "v", "y_m")
 
 
 def load(spec):
@@ -65,6 +68,38 @@ def load(spec):
     return fns
 
 
+def draws(spec, key, jitter, n):
+    """(w, u): the first *n* samples' draws of the stream of *key*, as the driver's loop draws
+    them: w (n, CAMPAIGN_IO_NW) the sensor's standard normals, u (n,) the jitter uniforms
+    in [0, 1) (zeros when *jitter* is 0: none are drawn)."""
+    from .build import library
+
+    lib = ctypes.CDLL(str(library(spec)))
+    f, nw = lib.campaign_draws, lib.campaign_noise_channels()
+    f.restype = None
+    f.argtypes = [_P(ctypes.c_uint64), ctypes.c_double, ctypes.c_long, _D, _D]
+    key, w, u = np.ascontiguousarray(key, dtype=np.uint64), np.zeros(nw * n), np.zeros(n)
+    f(_arr(key, ctypes.c_uint64), float(jitter), int(n), _arr(w), _arr(u))
+    return w.reshape(n, nw), u
+
+
+def noise_internals(spec, key, n):
+    """(the generator's first *n* words from *key*, the ziggurat's table (k, w, f)), for the
+    tests of campaign_noise.h against the published algorithms."""
+    from .build import library
+
+    lib = ctypes.CDLL(str(library(spec)))
+    U = _P(ctypes.c_uint64)
+    lib.campaign_noise_words.restype = lib.campaign_noise_table.restype = None
+    lib.campaign_noise_words.argtypes = [U, ctypes.c_long, U]
+    lib.campaign_noise_table.argtypes = [U, _D, _D]
+    key, words = np.ascontiguousarray(key, dtype=np.uint64), np.zeros(n, dtype=np.uint64)
+    lib.campaign_noise_words(_arr(key, ctypes.c_uint64), int(n), _arr(words, ctypes.c_uint64))
+    k, w, f = np.zeros(256, dtype=np.uint64), np.zeros(256), np.zeros(256)
+    lib.campaign_noise_table(_arr(k, ctypes.c_uint64), _arr(w), _arr(f))
+    return words, (k, w, f)
+
+
 def period_starts(frequency_hz, Ts, periods):
     """First sample of each reference period (k Ts >= j / f), and the end of the last."""
     return [int(math.ceil(j / (frequency_hz * Ts) - 1e-9)) for j in range(periods + 1)]
@@ -75,37 +110,36 @@ def _arr(a, ct=ctypes.c_double):
 
 
 def simulate_case(spec, params, row, trace=False):
-    """Run one case row; returns (driver record dict, trace (t, y, e_p, v) per sample or None).
+    """Run one case row; returns (driver record dict, trace (TRACE: t, y, e_p, v, y_m) per
+    sample or None).
 
-    The noise and jitter come from the case's own stream (draws.noise_seed), drawn chunk
-    by chunk in sample order, so the draws do not depend on CHUNK."""
+    The noise and jitter come from the case's own stream (draws.noise_key), drawn by the
+    driver in sample order, so they do not depend on CHUNK."""
     begin, advance, params_size, state_size = load(spec)
     if len(params) != params_size:
         raise RuntimeError(f"params: {len(params)} bytes, the library's struct has {params_size}")
     starts = np.asarray(row["period_start"], dtype=np.int_)
     n, n_per = int(starts[-1]), len(starts) - 1
-    rng = np.random.default_rng(noise_seed(row["seed"], row["id"]))
     keep = [np.asarray(row[k], dtype=float) for k in ("p_plant", "x_plant0")] + \
-        [np.array([row[s] for s in SENSOR], dtype=float)]
+        [np.array([row[s] for s in SENSOR], dtype=float), noise_key(row["seed"], row["id"])]
     sum_sq, max_e = np.zeros(n_per), np.zeros(n_per)
     c = Case(n, row["Ts"], row["amplitude"], row["frequency_hz"], row["y_limit"], _arr(keep[2]), _arr(keep[0]),
-             _arr(keep[1]), None, None, n_per, _arr(starts, ctypes.c_long), None)
+             _arr(keep[1]), _arr(keep[3], ctypes.c_uint64), float(row["jitter"]), n_per,
+             _arr(starts, ctypes.c_long), None)
     r = CaseResult()
     r.sum_sq, r.max_abs_e = _arr(sum_sq), _arr(max_e)
     pbuf = ctypes.create_string_buffer(bytes(params), len(params))
     state = ctypes.create_string_buffer(state_size)
     st = begin(state, ctypes.byref(c), pbuf, ctypes.byref(r))
     traces, done = [], 0
+    nt = len(TRACE)
     while st == 0 and done < n:
-        m = min(CHUNK, n - done)
-        w = rng.standard_normal(2 * m)
-        jit = row["jitter"] * rng.uniform(-1.0, 1.0, m) if row["jitter"] > 0 else None
-        tr = np.zeros(4 * m) if trace else None
-        c.w, c.jitter = _arr(w), (_arr(jit) if jit is not None else None)
+        m = min(CHUNK, n - done) if trace else n - done
+        tr = np.zeros(nt * m) if trace else None
         c.trace = _arr(tr) if tr is not None else None
         k = advance(state, ctypes.byref(c), pbuf, ctypes.byref(r), m)
         if trace:
-            traces.append(tr[:4 * k])
+            traces.append(tr[:nt * k])
         done += k
         if k < m:
             break
@@ -115,7 +149,7 @@ def simulate_case(spec, params, row, trace=False):
                saturated_samples=int(r.saturated_samples), diverged=bool(r.diverged),
                t_diverged=float(r.t_diverged) if r.diverged else None, max_abs_v=float(r.max_abs_v),
                rms_e=[float(x) for x in np.sqrt(sum_sq / counts)], max_abs_e=[float(x) for x in max_e])
-    return rec, (np.concatenate(traces).reshape(-1, 4) if trace and traces else None)
+    return rec, (np.concatenate(traces).reshape(-1, nt) if trace and traces else None)
 
 
 def verdict(row, rec, criteria):

@@ -2,7 +2,7 @@
 
 The case is drawn again from the campaign's config and seed (DIR/config.toml,
 DIR/campaign.json) and run by the same compiled driver, this time with its trace
-(t, y, e_p and the applied v at every sample). The row it computes is compared with
+(t, y, e_p, the applied v and the measured y at every sample: native.TRACE). The row it computes is compared with
 the table's value for value; OUT/campaign-case-ID/ gets case.json (the row, the
 comparison) and trace.png.
 """

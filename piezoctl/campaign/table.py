@@ -24,8 +24,9 @@ import pyarrow.parquet as pq
 from piezoctl.jsonio import write_bytes_atomic, write_json_atomic
 
 MANIFEST, PARTS, TABLE, CONFIG = "campaign.json", "parts", "cases.parquet", "config.toml"
-#: the manifest's layout version (a different one is a mismatch, not a resume)
-FORMAT = 1
+#: the manifest's layout version, and of the cases' random streams (a different one is a
+#: mismatch, not a resume: 2 draws the noise and jitter in the driver, campaign_noise.h)
+FORMAT = 2
 
 
 def schema(param_columns) -> pa.Schema:
