@@ -205,6 +205,19 @@ def test_rerun_of_one_case_matches_the_table(first, tmp_path, capsys):
 
 
 # ----------------------------------------------------------------------------- failures
+def test_rerun_of_a_case_of_a_mixed_campaign_matches_the_table(model, tmp_path, capsys):
+    """A campaign of Duhem and Bouc-Wen plants: the table has the columns of both models'
+    parameters, and a re-run case of either model matches its row."""
+    c = short_config(share_duhem=0.5, share_bouc_wen=0.5)
+    engine.run_campaign(c, 4, 3, tmp_path / "mix", workers=2, progress=False, plots=False)
+    rows = _rows(tmp_path / "mix")
+    assert {r["model"] for r in rows} == {"piezo", "bouc_wen"}
+    for m in ("piezo", "bouc_wen"):
+        i = next(r["id"] for r in rows if r["model"] == m)
+        main(["simulate", "--campaign-case", str(tmp_path / "mix"), str(i), "--out", str(tmp_path / "re")])
+        assert "matches the table" in capsys.readouterr().out, (m, i)
+
+
 def test_a_diverging_or_raising_case_is_a_failed_case_with_its_reason(first, cfg, model):
     p = engine.plan(cfg, 3, 3, first[0], model=model)
     spec, params = p.builds["piezo"]

@@ -62,6 +62,7 @@ def rerun(d: Path, case_id: int, out: Path) -> int:
     row = p.rows[case_id]
     spec, params = p.builds[row["model"]]
     got, tr = native.run_case(spec, params, row, p.criteria, trace=True)
+    got = table.as_stored(got, p.schema)  # the columns of the other plant models' parameters too
     stored = p.done.get(case_id)
     match = None if stored is None else _same(got, stored)
     dest = Path(out) / f"campaign-case-{case_id}"

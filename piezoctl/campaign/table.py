@@ -61,6 +61,12 @@ def read_done(out: Path, sch: pa.Schema) -> dict:
     return rows
 
 
+def as_stored(row, sch: pa.Schema) -> dict:
+    """*row* as the table stores it: every column of *sch* (None where the case has no such
+    parameter: another plant model's), each in the column's type."""
+    return pa.Table.from_pylist([row], schema=sch).to_pylist()[0]
+
+
 class PartWriter:
     """Buffers finished rows and writes them as part files: every *rows* rows or *seconds*
     seconds, and on close (a normal end or an interrupt)."""
