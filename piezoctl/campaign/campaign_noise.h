@@ -2,11 +2,12 @@
  * campaign_noise.h -- a case's random draws inside the driver: standard normals for the
  * sensor noise, uniforms for the sample-time jitter.
  *
- * Hand-written because the library generators cost a sixth of a sample: numpy's
+ * Hand-written because the library generators cost a sixteenth of a sample: numpy's
  * Generator drawn per chunk from Python costs 185 instructions per sample (2 normals and
- * 1 uniform, callgrind), and the same draws through numpy's C API (bitgen_t and
- * random_standard_normal of libnpyrandom) 161, against about 2900 for the whole loop.
- * Inline in the loop, the two classic algorithms below cost a few tens:
+ * 1 uniform, callgrind), its C functions alone (random_standard_normal, random_uniform on
+ * PCG64, which libnpyrandom exports) 160, against about 2900 for the whole loop. Inline in
+ * the loop, the two classic algorithms below cost a few tens (97 with campaign_draws' own
+ * loop and stores):
  *
  * - the bits: xoshiro256++ (Blackman & Vigna, "Scrambled linear pseudorandom number
  *   generators", ACM TOMS 47, 2021), period 2^256 - 1, seeded with four words of numpy's
