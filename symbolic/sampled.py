@@ -69,9 +69,13 @@ def velocity_gains(omega_v, Ts):
     With A = [[1, Ts], [0, 1]], C = [1, 0] and l = [l1, l2], det((I - lC)A) = 1 - l1 and
     trace = 2 - l1 - l2*Ts; a double pole at p gives l1 = 1 - p^2, l2 = (1 - p)^2/Ts
     (the alpha-beta filter at that bandwidth).
+
+    Formed from q = p - 1 = expm1(-omega_v*Ts): l1 = -q*(2 + q), l2 = q^2/Ts. The same
+    values without the cancellation of 1 - p at omega_v*Ts << 1, and the firmware needs
+    no exp of its own (expm1 is already generated for :func:`tau_pe_gain`).
     """
-    p = ca.exp(-omega_v * Ts)
-    return 1 - p * p, (1 - p) * (1 - p) / Ts
+    q = ca.expm1(-omega_v * Ts)
+    return -q * (2 + q), q * q / Ts
 
 
 def velocity_update(y_est, y_dot_est, y_meas, y_d_ddot, omega_v, Ts):

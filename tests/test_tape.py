@@ -199,3 +199,21 @@ def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
     for Ts in (1e-8, 2e-8, 1e-6, 5e-5, 1e-4, 3e-3):
         assert float(f(Ts)) == 1 / Ts
         assert np.float32(2) / (np.float32(2) * np.float32(Ts)) == np.float32(1) / np.float32(Ts)
+
+
+@pytest.mark.parametrize("observer", ["paper", "plant-model"])
+def test_sampled_step_has_no_exp_only_expm1(observer):
+    """The sampled formulation's exponentials are all expm1 (the velocity gains from
+    q = expm1(-omega_v Ts), symbolic.sampled.velocity_gains), so the float firmware needs
+    only the generated expm1 and links no libm exp."""
+    from piezoctl.config import copy_config
+
+    cfg = copy_config(piezoctl.load_config())
+    cfg["controller"]["formulation"] = "sampled"
+    cfg["target"]["sample_period"] = 5e-5
+    cfg["observer"]["kind"] = observer
+    M = piezoctl.build_model(cfg)
+    nodes, outs = tape._prepared(g.kernel_function(M, "controller_step", "k"))
+    ops = [nodes[k][0] for k in tape._live(nodes, outs)]
+    assert ca.OP_EXP not in ops
+    assert ca.OP_EXPM1 in ops
