@@ -171,21 +171,27 @@ def test_result_check_is_nan_exactly_when_an_output_is_not_finite(tmp_path):
     assert run(np.full(n, big)) == 0 and run(np.array([big, -big, np.inf, big])) == 1
 
 
-@pytest.mark.parametrize("observer", ["paper", "plant-model"])
-def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
-    """The sampled formulation's rates multiply the parameter-only 1/Ts (symbolic.sampled.
-    reciprocal), which the step reads precomputed: no division by Ts is left in the step with
-    the paper observer, and with the plant-model observer only the two of its tau_bar
-    (symbolic/plant_observer.py). CasADi rewrites x*(1/Ts) into x/Ts: a plain 1/Ts fails this."""
+def _sampled_step_tape(observer):
+    """(model, tape nodes, outputs) of the step of the default config made sampled at 20 kHz."""
     from piezoctl.config import copy_config
-    from piezoctl.symbolic import sampled
 
     cfg = copy_config(piezoctl.load_config())
     cfg["controller"]["formulation"] = "sampled"
     cfg["target"]["sample_period"] = 5e-5
     cfg["observer"]["kind"] = observer
     M = piezoctl.build_model(cfg)
-    nodes, outs = tape._prepared(g.kernel_function(M, "controller_step", "k"))
+    return (M, *tape._prepared(g.kernel_function(M, "controller_step", "k")))
+
+
+@pytest.mark.parametrize("observer", ["paper", "plant-model"])
+def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
+    """The sampled formulation's rates multiply the parameter-only 1/Ts (symbolic.sampled.
+    reciprocal), which the step reads precomputed: no division by Ts is left in the step with
+    the paper observer, and with the plant-model observer only the two of its tau_bar
+    (symbolic/plant_observer.py). CasADi rewrites x*(1/Ts) into x/Ts: a plain 1/Ts fails this."""
+    from piezoctl.symbolic import sampled
+
+    M, nodes, outs = _sampled_step_tape(observer)
     ts = next(k for k, (op, _, extra) in enumerate(nodes) if op == ca.OP_INPUT
               and tuple(extra) == (tape.PARAM_INPUT, M.layouts["p_ctrl"].index("Ts").start))
     hoisted = set(tape.hoisted_nodes(nodes, outs))
@@ -206,14 +212,7 @@ def test_sampled_step_has_no_exp_only_expm1(observer):
     """The sampled formulation's exponentials are all expm1 (the velocity gains from
     q = expm1(-omega_v Ts), symbolic.sampled.velocity_gains), so the float firmware needs
     only the generated expm1 and links no libm exp."""
-    from piezoctl.config import copy_config
-
-    cfg = copy_config(piezoctl.load_config())
-    cfg["controller"]["formulation"] = "sampled"
-    cfg["target"]["sample_period"] = 5e-5
-    cfg["observer"]["kind"] = observer
-    M = piezoctl.build_model(cfg)
-    nodes, outs = tape._prepared(g.kernel_function(M, "controller_step", "k"))
+    _, nodes, outs = _sampled_step_tape(observer)
     ops = [nodes[k][0] for k in tape._live(nodes, outs)]
     assert ca.OP_EXP not in ops
     assert ca.OP_EXPM1 in ops
