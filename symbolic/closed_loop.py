@@ -34,7 +34,8 @@ plant_step
     (zero-order hold on v'): tau_pr is exact (explicit solution, hysteresis
     module), y and y' are integrated by RK4 with a fixed number of substeps.
     A Prandtl-Ishlinskii plant carries its plays (x_plant.pi_z), exact on the
-    ramp by (PI1) (prandtl_ishlinskii module).
+    ramp by (PI1) (prandtl_ishlinskii module); its RK4 grid adds the plays' switch
+    times (PI4) to the substeps, so every piece sees a smooth force.
 """
 import casadi as ca
 
@@ -303,6 +304,12 @@ def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.R
         return ca.vertcat(z[1], plant.plant_acceleration(z[0], z[1], tau_at(t), P["m"], P["b"], P["k"], P["c"]))
 
     z = ca.vertcat(XP["y"], XP["y_dot"])
+    if "pi_w" in P:  # RK4 between the plays' switches too: the force is linear on every piece (PI4)
+        grid = prandtl_ishlinskii.split_grid(
+            prandtl_ishlinskii.switch_fractions(XP["pi_z"], v0, v1, P["pi_r_max"]), Ts, substeps)
+        for a, b in zip(grid[:-1], grid[1:]):
+            z = _rk4_piece(f, z, a, b)
+        return dict(y=z[0], y_dot=z[1], **_plant_hysteresis_ramp(P, XP, v0, v1, direction, regions))
     for i in range(substeps):
         t = i * h
         k1 = f(t, z)
@@ -311,3 +318,14 @@ def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.R
         k4 = f(t + h, z + h * k3)
         z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     return dict(y=z[0], y_dot=z[1], **_plant_hysteresis_ramp(P, XP, v0, v1, direction, regions))
+
+
+def _rk4_piece(f, z, a, b):
+    """One RK4 step of z' = f(t, z) from t = a to b (the stage times a, (a + b)/2, b: the end
+    is the next piece's start, so its force is evaluated once)."""
+    h, m = b - a, (a + b) / 2
+    k1 = f(a, z)
+    k2 = f(m, z + h / 2 * k1)
+    k3 = f(m, z + h / 2 * k2)
+    k4 = f(b, z + h * k3)
+    return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)

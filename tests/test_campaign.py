@@ -442,11 +442,13 @@ def test_the_driver_runs_the_simulators_sampled_loop(tmp_path, plant):
 
 def _coarse_configs():
     """The shipped configs whose campaign integrates the plant with another substep count than
-    the simulator (mcu-20khz in the default suite, the others slow)."""
+    the simulator, or draws Prandtl-Ishlinskii plants, whose step (RK4 split at the plays'
+    switches) no simulator count was chosen for (mcu-20khz in the default suite, the others
+    slow)."""
     out = []
     for path in sorted((ROOT / "configs").glob("*.toml")):
         c = piezoctl.load_config(path)
-        if c["campaign"]["substeps"] != c["simulation"]["substeps"]:
+        if c["campaign"]["substeps"] != c["simulation"]["substeps"] or c["campaign"]["share_prandtl_ishlinskii"] > 0:
             out.append(pytest.param(path.name, marks=() if path == MCU else pytest.mark.slow))
     return out
 
