@@ -211,8 +211,9 @@ def test_actuator_configs_are_the_identified_plant_in_their_unit_of_tau(name):
             assert np.allclose(cfg[sec][key], s * np.array(ident[sec][key]), rtol=1e-14, atol=0), key
     assert np.allclose(cfg["initial"]["theta_p_hat"], s * np.array(ident["initial"]["theta_p_hat"]), rtol=1e-14)
     for sec, key in (("plant", "m"), ("plant", "b"), ("plant", "k"), ("hysteresis", "alpha"),
-                     ("hysteresis", "v_s"), ("initial", "y"), ("initial", "mu_hat"), ("target", "v_max")):
+                     ("hysteresis", "v_s"), ("initial", "y"), ("target", "v_max")):
         assert cfg[sec][key] == ident[sec][key], (sec, key)
+    # mu_hat is unit-free, so its box is the same; mu_hat(0) within it is a controller choice, as the gains
     assert cfg["bounds"]["a_min"] / cfg["bounds"]["a_max"] == pytest.approx(
         ident["bounds"]["a_min"] / ident["bounds"]["a_max"], rel=1e-14)
     Ts = cfg["target"]["sample_period"]
