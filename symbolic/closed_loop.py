@@ -289,12 +289,14 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer_kind="paper"):
     return Xn, sig
 
 
-def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.REGIONS):
+def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.REGIONS, switches=True):
     """Plant + its hysteresis over one sample, v ramping from v0 to v1 (ZOH on v').
 
     Every point of the ramp moves from v0 in the direction of v1 - v0, so *direction*
     (+1 / -1, when the caller knows that sign) holds for every stage's hysteresis ramp,
-    and *regions* (the Duhem regions that hold v0 and v1, when the caller knows them) too."""
+    and *regions* (the Duhem regions that hold v0 and v1, when the caller knows them) too.
+    *switches* False: a Prandtl-Ishlinskii plant's grid without the plays' switch times, the
+    same values when no play switches inside the sample (prandtl_ishlinskii.interior_switches)."""
     h = Ts / substeps
 
     def tau_at(t):  # the hysteresis output along the ramp (exact for the Duhem and the plays)
@@ -305,8 +307,8 @@ def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.R
 
     z = ca.vertcat(XP["y"], XP["y_dot"])
     if "pi_w" in P:  # RK4 between the plays' switches too: the force is linear on every piece (PI4)
-        grid = prandtl_ishlinskii.split_grid(
-            prandtl_ishlinskii.switch_fractions(XP["pi_z"], v0, v1, P["pi_r_max"]), Ts, substeps)
+        fractions = prandtl_ishlinskii.switch_fractions(XP["pi_z"], v0, v1, P["pi_r_max"]) if switches else []
+        grid = prandtl_ishlinskii.split_grid(fractions, Ts, substeps)
         for a, b in zip(grid[:-1], grid[1:]):
             z = _rk4_piece(f, z, a, b)
         return dict(y=z[0], y_dot=z[1], **_plant_hysteresis_ramp(P, XP, v0, v1, direction, regions))

@@ -92,6 +92,13 @@ def switch_fractions(z, v0, v1, r_max):
     return out
 
 
+def interior_switches(fractions):
+    """How many f_i lie strictly inside (0, 1). With none, the switch times add only pieces of
+    zero length at 0 and Ts to the grid (an RK4 step of length 0 is the identity), so the
+    substeps' grid alone gives the same step."""
+    return sum(ca.logic_and(f > 0, f < 1) for f in fractions)
+
+
 def split_grid(fractions, Ts, substeps):
     """The sorted union of the uniform grid j*Ts/substeps (j = 0..substeps) and the switch
     times f_i*Ts (sorted): t_0 = 0 <= t_1 <= ... <= Ts, substeps + len(fractions) pieces.

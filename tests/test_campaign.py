@@ -527,3 +527,59 @@ def test_a_plant_model_that_does_not_build_exits_2_naming_its_share(cfg, model, 
     with pytest.raises(piezoctl.config.ConfigError, match="campaign.share_prandtl_ishlinskii"):
         engine.plan(c, 2, 0, tmp_path / "x", model=model)
     assert not (tmp_path / "x").exists()
+
+
+def test_the_switched_play_plant_step_is_the_emitted_one_bit_for_bit(tmp_path):
+    """campaign_plant_step of a Prandtl-Ishlinskii build (the plays' switch times in the RK4
+    grid only on a sample where a play switches inside the ramp, build._play_plant_files)
+    against the symbolic plant_step emitted whole, on play states reached by random input
+    histories and ramps with and without switches inside (no move, one ulp, short and long
+    moves): every output equal, and against CasADi's evaluation within a few ulps."""
+    import ctypes
+
+    from piezoctl.campaign import build
+
+    if not _builds_with("prandtl_ishlinskii"):
+        pytest.skip("the symbolic model does not build a prandtl_ishlinskii plant")
+    cfg = piezoctl.load_config(MCU)
+    cfg["hysteresis"]["model"] = "prandtl_ishlinskii"
+    cfg = piezoctl.config.validate(cfg)
+    M = piezoctl.build_model(cfg)
+    n = cfg["campaign"]["substeps"]
+    specs = {k: build.spec_for(cfg, M, "prandtl_ishlinskii", M, substeps=n, play_plant=k)[0] for k in build.PLAY_PLANTS}
+    assert "campaign_plant_split.c" in specs["switched"].sources
+    assert "campaign_plant_split.c" not in specs["emitted"].sources
+    nx, D = M.layouts["x_plant"].size, ctypes.POINTER(ctypes.c_double)
+    steps = {}
+    for k, spec in specs.items():
+        native.load(spec)
+        f = ctypes.CDLL(str(build.library(spec))).campaign_plant_step
+        f.restype, f.argtypes = ctypes.c_int, [D, ctypes.c_double, ctypes.c_double, ctypes.c_double, D, D]
+        steps[k] = f
+    pp = np.asarray(M.p_plant, dtype=float).ravel()
+    ref = build.plant_function(M, "ref", n)
+    count = build.switches_function(M, "count")
+    LXP, LP = M.layouts["x_plant"], M.layouts["p_plant"]
+    zs, rmax = LXP.index("pi_z"), float(pp[LP.index("pi_r_max")][0])
+    nz = zs.stop - zs.start
+    r = rmax * np.arange(nz) / nz
+    Ts, rng, kinds = cfg["target"]["sample_period"], np.random.default_rng(6), set()
+    for j in range(400):
+        z, v = np.zeros(nz), 0.0
+        for _ in range(int(rng.integers(1, 30))):
+            v = float(rng.uniform(-1.2, 1.2) * rmax)
+            z = np.maximum(v - r, np.minimum(v + r, z))
+        x = np.zeros(nx)
+        x[:2] = rng.normal(size=2) * [1e-6, 1e-3]
+        x[zs] = z
+        v1 = (v + rng.uniform(-1, 1) * 0.3 * rmax, v, np.nextafter(v, np.inf), v + rng.uniform(-1, 1) * 1e-3 * rmax,
+              rng.uniform(-1, 1) * rmax)[j % 5]
+        out = {}
+        for k, f in steps.items():
+            o = np.zeros(nx)
+            assert f(x.ctypes.data_as(D), v, v1, Ts, pp.ctypes.data_as(D), o.ctypes.data_as(D)) == 0
+            out[k] = o
+        kinds.add(float(count(x, v, v1, Ts, pp)) > 0)
+        assert np.array_equal(out["switched"], out["emitted"]), (x, v, v1, out)
+        np.testing.assert_allclose(out["switched"], np.asarray(ref(x, v, v1, Ts, pp)).ravel(), rtol=1e-13, atol=0)
+    assert kinds == {True, False}  # both kernels ran

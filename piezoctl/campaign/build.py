@@ -12,7 +12,9 @@ shared library per (config structure, plant model), cached by a hash of its sour
   every RK4 stage and then selects; the chosen kernel gives the same values (the
   docstring says why) at about a third of the instructions (docs/performance.md).
   Another hysteresis model is emitted here from its symbolic plant step the same way the
-  generator emits the Duhem one. Both integrate y, y' by RK4 at ``campaign.substeps``
+  generator emits the Duhem one; the Prandtl-Ishlinskii step twice, with and without the
+  plays' switch times in its RK4 grid, and a C branch on the count of plays switching inside
+  the sample picks one (``_play_plant_files``: the same values). Both integrate y, y' by RK4 at ``campaign.substeps``
   per sample (the simulator: ``simulation.substeps``); the integration error of that
   count against a fine reference is bounded in piezoctl/campaign/accuracy.py.
 * ``campaign_io`` is the symbolic reference block and the simulator's sensor model
@@ -169,10 +171,11 @@ def _emitted_plant_files(Mp, substeps):
     return {"campaign_plant.c": c, "campaign_plant.h": h}
 
 
-def plant_function(M, name, substeps, direction=None, regions=None):
+def plant_function(M, name, substeps, direction=None, regions=None, switches=True):
     """The symbolic plant step of model *M* (closed_loop.plant_step, RK4 at *substeps* per
     sample), CSE'd; *direction* +1 / -1 builds the sweep of that direction of travel only,
-    *regions* the Duhem regions of hysteresis.REGIONS the ramp lies in."""
+    *regions* the Duhem regions of hysteresis.REGIONS the ramp lies in, *switches* False a
+    Prandtl-Ishlinskii step without the plays' switch times in its grid."""
     import casadi as ca
     from piezoctl.symbolic import closed_loop, hysteresis
     from piezoctl.symbolic.model import _dict_vec
@@ -181,9 +184,81 @@ def plant_function(M, name, substeps, direction=None, regions=None):
     (xp, XP), (pp, P) = LXP.sym(), LP.sym()
     v0, v1, Ts = ca.SX.sym("v0"), ca.SX.sym("v1"), ca.SX.sym("Ts")
     XPn = closed_loop.plant_step(P, XP, v0, v1, Ts, int(substeps), direction=direction,
-                                 regions=regions or hysteresis.REGIONS)
+                                 regions=regions or hysteresis.REGIONS, switches=switches)
     return ca.Function(name, [xp, v0, v1, Ts, pp], ca.cse([_dict_vec(LXP, XPn)]),
                        ["x", "v0", "v1", "Ts", "p_plant"], ["x_next"])
+
+
+def switches_function(M, name):
+    """The number of plays of a Prandtl-Ishlinskii plant that switch strictly inside the
+    sample's ramp (prandtl_ishlinskii.interior_switches of switch_fractions), CSE'd."""
+    import casadi as ca
+    from piezoctl.symbolic import prandtl_ishlinskii
+
+    LXP, LP = M.layouts["x_plant"], M.layouts["p_plant"]
+    (xp, XP), (pp, P) = LXP.sym(), LP.sym()
+    v0, v1, Ts = ca.SX.sym("v0"), ca.SX.sym("v1"), ca.SX.sym("Ts")
+    n = prandtl_ishlinskii.interior_switches(prandtl_ishlinskii.switch_fractions(XP["pi_z"], v0, v1, P["pi_r_max"]))
+    return ca.Function(name, [xp, v0, v1, Ts, pp], ca.cse([ca.SX(n)]), ["x", "v0", "v1", "Ts", "p_plant"], ["n"])
+
+
+def _dispatched_plant_files(M, funs, comment, decls, body):
+    """campaign_plant_<kernel>.c, one per CasADi function of *funs* ({symbol: function};
+    separate files: each emitted kernel defines its own symbol prefix), campaign_plant.h, and
+    campaign_plant.c: campaign_plant_step under the C comment *comment*, with work arrays for
+    every kernel, the declarations *decls*, arg = (x, v0, v1, Ts, p), then the C lines *body*
+    that call the kernels."""
+    out, sz, protos = {}, dict(sz_arg=1, sz_res=1, sz_iw=1, sz_w=1), ""
+    for name, fun in funs.items():
+        body_c, ws = _emit(fun)
+        sz = {k: max(v, ws[k]) for k, v in sz.items()}
+        out[f"{name}.c"] = ('#include <math.h>\n\n#include "campaign_plant.h"\n\n#define casadi_real double\n'
+                            '#define CASADI_SYMBOL_EXPORT\n\n' + body_c)
+        protos += (f"int {name}(const double **arg, double **res, casadi_int *iw, double *w, int mem);\n"
+                   f"int {name}_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w);\n"
+                   f"int {name}_casadi_int_size(void);\nint {name}_casadi_real_size(void);\n")
+    out["campaign_plant.h"] = (
+        "#ifndef CAMPAIGN_PLANT_H\n#define CAMPAIGN_PLANT_H\n#define casadi_int int\n"
+        f"#define CAMPAIGN_PLANT_NX {M.layouts['x_plant'].size}\n"
+        "int campaign_plant_step(const double *x, double v0, double v1, double Ts, const double *p, "
+        "double *x_next);\n" + protos + "#endif\n")
+    out["campaign_plant.c"] = (
+        '#include <math.h>\n\n#include "campaign_plant.h"\n\n' + comment +
+        "int campaign_plant_step(const double *x, double v0, double v1, double Ts, const double *p, "
+        "double *x_next)\n{\n"
+        f"    const double *arg[{sz['sz_arg']}];\n    double *res[{sz['sz_res']}];\n"
+        f"    casadi_int iw[{sz['sz_iw']}];\n    double w[{sz['sz_w']}];\n" + decls +
+        "    arg[0] = x;\n    arg[1] = &v0;\n    arg[2] = &v1;\n    arg[3] = &Ts;\n    arg[4] = p;\n" + body + "}\n")
+    return out
+
+
+#: the kernels of the Prandtl-Ishlinskii plant step: name -> switches in the grid
+PLAY_KERNELS = {"split": True, "smooth": False}
+
+
+def _play_plant_files(M, substeps):
+    """campaign_plant_<kernel>.c: the Prandtl-Ishlinskii plant step with the plays' switch
+    times in its RK4 grid ("split") and without ("smooth"), and the count of plays switching
+    inside the sample; campaign_plant.c: campaign_plant_step running "smooth" when that count
+    is 0, "split" otherwise.
+
+    Exactness: with no f_i inside (0, 1), the split grid is the substeps' grid with pieces of
+    zero length at 0 and Ts (fmin / fmax return one of their operands, so its other points are
+    the substeps' own values); an RK4 step of length 0 adds h/6*(...) = 0, so both kernels give
+    the same values. A sample switches a play once per play and half period of the reference,
+    so the smooth kernel (substeps pieces, not substeps + N - 1) runs on almost every sample."""
+    funs = {f"campaign_plant_{d}": plant_function(M, f"campaign_plant_{d}", substeps, switches=sw)
+            for d, sw in PLAY_KERNELS.items()}
+    funs["campaign_plant_switches"] = switches_function(M, "campaign_plant_switches")
+    return _dispatched_plant_files(
+        M, funs,
+        "/* The plays' switch times in the RK4 grid only on a sample where a play switches inside\n"
+        " * the ramp (piezoctl/campaign/build.py, _play_plant_files, says why the values are the same). */\n",
+        "    double n_inside = 0.0;\n",
+        "    res[0] = &n_inside;\n"
+        "    if (campaign_plant_switches(arg, res, iw, w, 0)) return 1;\n"
+        "    res[0] = x_next;\n"
+        "    return n_inside > 0.5 ? campaign_plant_split(arg, res, iw, w, 0) : campaign_plant_smooth(arg, res, iw, w, 0);\n")
 
 
 #: the kernels of the directional Duhem plant step: name -> (direction, regions)
@@ -196,47 +271,27 @@ BAND_INNER = "(1.0 - 0x1p-30)"
 
 def _directional_plant_files(M, substeps):
     """campaign_plant_<kernel>.c: the Duhem plant step, one kernel per direction of travel,
-    and per direction for a ramp inside the band (separate files: each emitted kernel
-    defines its own symbol prefix); campaign_plant.c: campaign_plant_step choosing one.
+    and per direction for a ramp inside the band; campaign_plant.c: campaign_plant_step
+    choosing one.
 
     Exactness: every stage's ramp runs from v0 toward v1, so the sweep in the direction of
     v1 - v0 is the branch the symbolic if_else(v1 >= v0, up, down) selects; a Duhem region
     the ramp does not enter has a zero-length part (both ends clip to its edge), whose
     relax_segment is the identity exactly (exp(-0) = 1, p*0, expm1(-0)*x = -0), so leaving
     the below and above regions out of a ramp inside the band changes no value."""
-    out, sz, protos = {}, dict(sz_arg=1, sz_res=1, sz_iw=1, sz_w=1), ""
-    for d, (s, regions) in DIRECTIONAL_KERNELS.items():
-        name = f"campaign_plant_{d}"
-        body, ws = _emit(plant_function(M, name, substeps, s, regions))
-        sz = {k: max(v, ws[k]) for k, v in sz.items()}
-        out[f"{name}.c"] = ('#include <math.h>\n\n#include "campaign_plant.h"\n\n#define casadi_real double\n'
-                            '#define CASADI_SYMBOL_EXPORT\n\n' + body)
-        protos += (f"int {name}(const double **arg, double **res, casadi_int *iw, double *w, int mem);\n"
-                   f"int {name}_work(casadi_int *sz_arg, casadi_int *sz_res, casadi_int *sz_iw, casadi_int *sz_w);\n"
-                   f"int {name}_casadi_int_size(void);\nint {name}_casadi_real_size(void);\n")
-    out["campaign_plant.h"] = (
-        "#ifndef CAMPAIGN_PLANT_H\n#define CAMPAIGN_PLANT_H\n#define casadi_int int\n"
-        f"#define CAMPAIGN_PLANT_NX {M.layouts['x_plant'].size}\n"
-        "int campaign_plant_step(const double *x, double v0, double v1, double Ts, const double *p, "
-        "double *x_next);\n" + protos + "#endif\n")
+    funs = {f"campaign_plant_{d}": plant_function(M, f"campaign_plant_{d}", substeps, s, regions)
+            for d, (s, regions) in DIRECTIONAL_KERNELS.items()}
     v_s = M.layouts["p_plant"].index("v_s").start
-    out["campaign_plant.c"] = (
-        '#include <math.h>\n\n#include "campaign_plant.h"\n\n'
+    return _dispatched_plant_files(
+        M, funs,
         "/* One sweep of the exact ramp per RK4 stage, the one the symbolic select takes: in the\n"
         " * direction of v1 - v0, and over the band alone when the whole ramp lies in it\n"
-        " * (piezoctl/campaign/build.py, _directional_plant_files, says why the values are the same). */\n"
-        "int campaign_plant_step(const double *x, double v0, double v1, double Ts, const double *p, "
-        "double *x_next)\n{\n"
-        f"    const double *arg[{sz['sz_arg']}];\n    double *res[{sz['sz_res']}];\n"
-        f"    casadi_int iw[{sz['sz_iw']}];\n    double w[{sz['sz_w']}];\n"
-        f"    const double inner = p[{v_s}] * {BAND_INNER};\n"
-        "    arg[0] = x;\n    arg[1] = &v0;\n    arg[2] = &v1;\n    arg[3] = &Ts;\n    arg[4] = p;\n"
+        " * (piezoctl/campaign/build.py, _directional_plant_files, says why the values are the same). */\n",
+        f"    const double inner = p[{v_s}] * {BAND_INNER};\n",
         "    res[0] = x_next;\n"
         "    if (fabs(v0) <= inner && fabs(v1) <= inner)\n"
         "        return v1 >= v0 ? campaign_plant_band_up(arg, res, iw, w, 0) : campaign_plant_band_down(arg, res, iw, w, 0);\n"
-        "    return v1 >= v0 ? campaign_plant_up(arg, res, iw, w, 0) : campaign_plant_down(arg, res, iw, w, 0);\n"
-        "}\n")
-    return out
+        "    return v1 >= v0 ? campaign_plant_up(arg, res, iw, w, 0) : campaign_plant_down(arg, res, iw, w, 0);\n")
 
 
 #: the plant step a Duhem case runs: "directional" (the default), "generated"
@@ -245,16 +300,25 @@ def _directional_plant_files(M, substeps):
 DUHEM_PLANTS = ("directional", "generated", "emitted")
 
 
-def spec_for(cfg, M, model, plant_model=None, render=None, duhem_plant="directional", substeps=None):
+#: the plant step a Prandtl-Ishlinskii case runs: "switched" (the default: the grid with the
+#: plays' switch times only on a sample with a switch inside, _play_plant_files) or "emitted"
+#: (the symbolic plant_step emitted whole)
+PLAY_PLANTS = ("switched", "emitted")
+
+
+def spec_for(cfg, M, model, plant_model=None, render=None, duhem_plant="directional", substeps=None,
+             play_plant="switched"):
     """(BuildSpec, params bytes) of the case library for plant hysteresis *model*.
 
     The plant step integrates y, y' by RK4 at *substeps* per sample (default
     ``campaign.substeps``; docs/campaign.md gives its integration error). The Duhem models
     run the plant step *duhem_plant* (DUHEM_PLANTS; "generated" is the generated file, at
     ``simulation.substeps``); another model's plant step is emitted from *plant_model*
-    (the symbolic model built with it)."""
+    (the symbolic model built with it); a Prandtl-Ishlinskii plant's, *play_plant* (PLAY_PLANTS)."""
     if duhem_plant not in DUHEM_PLANTS:
         raise ValueError(f"duhem_plant: one of {DUHEM_PLANTS}, got {duhem_plant!r}")
+    if play_plant not in PLAY_PLANTS:
+        raise ValueError(f"play_plant: one of {PLAY_PLANTS}, got {play_plant!r}")
     n = int(cfg["campaign"]["substeps"] if substeps is None else substeps)
     prec = cfg["target"]["precision"]
     sfx = {"float": "f32", "double": "f64"}[prec]
@@ -270,6 +334,9 @@ def spec_for(cfg, M, model, plant_model=None, render=None, duhem_plant="directio
     elif model in DUHEM_MODELS and duhem_plant == "directional":
         files.update(_directional_plant_files(pm, n))
         plant_srcs = ("campaign_plant.c", *(f"campaign_plant_{d}.c" for d in DIRECTIONAL_KERNELS))
+    elif model == "prandtl_ishlinskii" and play_plant == "switched":
+        files.update(_play_plant_files(pm, n))
+        plant_srcs = ("campaign_plant.c", *(f"campaign_plant_{d}.c" for d in (*PLAY_KERNELS, "switches")))
     else:
         files.update(_emitted_plant_files(pm, n))
     files.update(_driver_files())
