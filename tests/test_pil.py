@@ -101,6 +101,23 @@ def test_replay_vectors_cover_every_edge(setup):
     assert np.all(vec.x == pil.f32(vec.x))  # the firmware receives exactly these
 
 
+def test_random_draws_stay_in_their_projection_boxes_with_their_residuals(setup):
+    """A drawn estimate near a bound with the trajectory's residual kept would leave its box
+    (estimate + residual > max): the draws carry no residual, so set_state accepts every one."""
+    L = setup.M.layouts["x_ctrl"]
+    x = np.array(pil._trajectory_samples(setup, 50)[0])
+    boxes = pil._bounds(setup)
+    for name, (lo, hi) in boxes.items():
+        x[:, L.index(name + "_res")] = np.maximum(np.abs(np.asarray(hi) - np.asarray(lo)), 1.0)  # a carry as wide as the box
+    meas, ref = np.zeros((len(x), 2)), np.zeros((len(x), 3))
+    rows, _ = pil._random_near(setup, x, meas, ref, np.random.default_rng(0), 200)
+    for name, (lo, hi) in boxes.items():
+        est = np.array([r[0][L.index(name)] for r in rows])
+        tot = est + np.array([r[0][L.index(name + "_res")] for r in rows])
+        for v in (est, tot):
+            assert np.all((v >= pil.f32(lo)) & (v <= pil.f32(hi))), name
+
+
 # ---------------------------------------------------------------- cross build
 
 

@@ -244,7 +244,11 @@ def _direction_reversal(S: Setup, x, meas, ref, rng, count):
 
 
 def _random_near(S: Setup, x, meas, ref, rng, count):
-    """Random draws around trajectory points, within physical ranges."""
+    """Random draws around trajectory points, within physical ranges.
+
+    A drawn estimate has no carry: its compensated-sum residual is set to 0, so estimate +
+    residual stays in its projection box (a kept residual could take a draw near a bound out
+    of it, a state set_state rightly rejects)."""
     L = S.M.layouts["x_ctrl"]
     rows, kinds = [], []
     W = L.index("W_hat")
@@ -252,8 +256,10 @@ def _random_near(S: Setup, x, meas, ref, rng, count):
         j = rng.integers(len(x))
         xv = x[j].copy()
         xv[W] = rng.uniform(-2.0, 2.0, W.stop - W.start)
+        xv[L.index("W_hat_res")] = 0.0
         for name, (lo, hi) in _bounds(S).items():
             xv[L.index(name)] = rng.uniform(lo, hi)
+            xv[L.index(name + "_res")] = 0.0
         xv[L.index("y_hat")] = xv[L.index("y_hat")] + rng.normal(0, 1e-3)
         xv[L.index("tau_hat")] = xv[L.index("tau_hat")] + rng.normal(0, 1.0)
         mv = meas[j] + rng.normal(0, 1e-3, 2)
