@@ -204,14 +204,16 @@ def _command(C, X, dv_cmd):
 
     v is the command sent (the accumulator rounded to the working precision); the
     plant ramps from the previous v to this one, so (v - v_prev)/Ts is the applied
-    rate (exact in float32: both are representable and close).
+    rate (exact in float32: both are representable and close). The limits are tested on
+    the very sum that is sent unsaturated, acc + res: (v_acc + v_res) + dv rounds
+    differently from v_acc + (v_res + dv), and a test on it let v_max + 1 ulp through.
     """
     Ts, v_prev = C["Ts"], X["v"]
     upper = ca.fmin(C["v_max"], v_prev + C["dv_max"] * Ts)
     lower = ca.fmax(C["v_min"], v_prev - C["dv_max"] * Ts)
-    v_free = X["v_acc"] + X["v_res"] + dv_cmd
-    saturated = ca.logic_or(v_free > upper, v_free < lower)
     acc, res = accumulate(X["v_acc"], X["v_res"], dv_cmd)
+    v_free = acc + res
+    saturated = ca.logic_or(v_free > upper, v_free < lower)
     acc = ca.if_else(saturated, clip(v_free, lower, upper), acc)
     res = ca.if_else(saturated, 0, res)
     return acc, res, acc + res, saturated

@@ -34,6 +34,8 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 HARNESS = HERE / "harness.c"
+#: inputs a long run found a property violation on, kept as seeds (named <precision>_<what>)
+REGRESSIONS = HERE / "regressions"
 SFX = {"float": "f32", "double": "f64"}
 CLANG = os.environ.get("PIEZOCTL_CLANG", "clang")
 #: libFuzzer + ASan + UBSan, every UB report fatal; -ffp-contract=off as the documented
@@ -177,6 +179,8 @@ def seed_inputs(gen_dir: Path, precision: str, cfg: dict | None = None) -> dict[
         seeds[f"in_{k:02d}"] = bytes([0, 4, 7, 1, 3, 128, 1, 0]) + edit + steps
     seeds["fresh"] = bytes([0, 3, 0xAB, 2, 3, 0x00, 1, 3, 0x52, 4])
     seeds["reinit_bad"] = bytes([0]) + steps + bytes([0, 1, 1, 7, 0]) + steps + bytes([1])
+    for f in sorted(REGRESSIONS.glob(f"{precision}_*")):   # inputs a long run once failed on
+        seeds[f"regression_{f.name}"] = f.read_bytes()
     return seeds
 
 
