@@ -312,24 +312,21 @@ def plant_step(P, XP, v0, v1, Ts, substeps, direction=None, regions=hysteresis.R
         fractions = prandtl_ishlinskii.switch_fractions(XP["pi_z"], v0, v1, P["pi_r_max"]) if switches else []
         grid = prandtl_ishlinskii.split_grid(fractions, Ts, substeps)
         for a, b in zip(grid[:-1], grid[1:]):
-            z = _rk4_piece(f, z, a, b)
+            z = _rk4_step(f, z, b - a, a, (a + b) / 2, b)
         return dict(y=z[0], y_dot=z[1], **_plant_hysteresis_ramp(P, XP, v0, v1, direction, regions))
     for i in range(substeps):
         t = i * h
-        k1 = f(t, z)
-        k2 = f(t + h / 2, z + h / 2 * k1)
-        k3 = f(t + h / 2, z + h / 2 * k2)
-        k4 = f(t + h, z + h * k3)
-        z = z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        z = _rk4_step(f, z, h, t, t + h / 2, t + h)
     return dict(y=z[0], y_dot=z[1], **_plant_hysteresis_ramp(P, XP, v0, v1, direction, regions))
 
 
-def _rk4_piece(f, z, a, b):
-    """One RK4 step of z' = f(t, z) from t = a to b (the stage times a, (a + b)/2, b: the end
-    is the next piece's start, so its force is evaluated once)."""
-    h, m = b - a, (a + b) / 2
-    k1 = f(a, z)
-    k2 = f(m, z + h / 2 * k1)
-    k3 = f(m, z + h / 2 * k2)
-    k4 = f(b, z + h * k3)
+def _rk4_step(f, z, h, t0, t_mid, t1):
+    """One RK4 step of z' = f(t, z) of length h, with its stage times given as the caller forms
+    them: the uniform grid's t, t + h/2, t + h, and a switch-split piece's a, (a + b)/2, b (the
+    end is the next piece's start, so its force is evaluated once). Either way the expressions,
+    and so the rounding, are those each grid had on its own."""
+    k1 = f(t0, z)
+    k2 = f(t_mid, z + h / 2 * k1)
+    k3 = f(t_mid, z + h / 2 * k2)
+    k4 = f(t1, z + h * k3)
     return z + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)

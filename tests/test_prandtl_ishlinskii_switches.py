@@ -91,7 +91,8 @@ def _step_fun(substeps, split=True):
         h, y = v[2] / substeps, x
         fr = lambda t, q: ca.vertcat(q[1], (P["k"] * P["c"] * tau(t) - P["b"] * q[1] - P["k"] * q[0]) / P["m"])
         for i in range(substeps):
-            y = closed_loop._rk4_piece(fr, y, i * h, (i + 1) * h)
+            a, b = i * h, (i + 1) * h
+            y = closed_loop._rk4_step(fr, y, b - a, a, (a + b) / 2, b)
         out = dict(y=y[0], y_dot=y[1])
     return ca.Function("s", [x, z, v], [ca.vertcat(out["y"], out["y_dot"])])
 
