@@ -348,9 +348,10 @@ def _status_defines() -> str:
 
 
 # ------------------------------------------------------------------ render / write / check
-def render(cfg, precisions=("float", "double"), hoist: bool = True) -> dict:
+def render(cfg, precisions=("float", "double"), hoist: bool = True, loops: bool = True) -> dict:
     """{relative path: bytes} of the whole generated tree for *cfg*. ``hoist=False`` computes
-    the parameter-only values in the step (the reference of the bit-for-bit test)."""
+    the parameter-only values in the step, ``loops=False`` emits the step's repeated
+    statements flat (codegen/tape_loops.py): the references of the bit-for-bit tests."""
     precs = [p for p in ("float", "double") if p in precisions]
     M = piezoctl.build_model(cfg)
     kc = {}
@@ -362,9 +363,9 @@ def render(cfg, precisions=("float", "double"), hoist: bool = True) -> dict:
             kf = kernel_function(M, key, name)
             dump = casadi_dump(kf, real)
             nc = 0
-            if key == "controller_step":  # the firmware step: typed selects, hoisting (see emit_kernel)
+            if key == "controller_step":  # the firmware step: typed selects, hoisting, loops (emit_kernel)
                 nc = hoisted_count(kf) if hoist else 0
-                dump = emit_kernel(dump, kf, real, f"{PRECOMPUTE}_{sfx}" if nc else None)
+                dump = emit_kernel(dump, kf, real, f"{PRECOMPUTE}_{sfx}" if nc else None, loops)
             store[prec] = (cgen_f32.postprocess(dump, name, real), dict(cgen_f32.work_sizes(dump, name), nc=nc))
     files = {}
     line_maps = {}

@@ -10,7 +10,7 @@ import re
 import casadi as ca
 import numpy as np
 
-from . import cgen_f32
+from . import cgen_f32, tape_loops
 
 
 # ------------------------------------------------------------------ controller tape emitter
@@ -36,7 +36,11 @@ from . import cgen_f32
 #   (precompute_c: init calls it once) from the same nodes, and the step reads them
 #   as an input (arg[HOIST_ARG]); same operations on the same operands in the same
 #   precision, so the same values (tests/test_codegen.py compares the two builds bit
-#   for bit), and the tape the error analysis walks is the same tape.
+#   for bit), and the tape the error analysis walks is the same tape;
+# * repeated statements (codegen/tape_loops.py: the W_hat update (41) with its
+#   accumulation, per element) as C loops of constant trip count, each element the
+#   same operations on the same operands (tests/test_tape_loops.py: bit for bit
+#   against the flat statements); the static cycle bound takes the recorded trips.
 # Locals are reused once dead; the compiler allocates registers.
 
 _BOOL_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_NOT: "!", ca.OP_AND: "&&", ca.OP_OR: "||",
@@ -112,6 +116,17 @@ def _live(nodes, outs):
         if k not in live:
             live.add(k)
             todo += list(nodes[k][1])
+    return live
+
+
+def _live_from(nodes, roots, cut) -> set:
+    """Nodes reachable from ``roots`` without entering ``cut``."""
+    live, todo = set(), [k for k in roots if k not in cut]
+    while todo:
+        k = todo.pop()
+        if k not in live:
+            live.add(k)
+            todo += [a for a in nodes[k][1] if a not in cut]
     return live
 
 
@@ -208,7 +223,7 @@ def hoisted_count(f: ca.Function) -> int:
 
 
 def tape_c_body(f: ca.Function, calls: dict | None = None, finite_check: bool = False,
-                hoist: bool = False) -> str:
+                hoist: bool = False, loops: bool = False) -> str:
     """C statements evaluating f's tape (arg/res as in CasADi's calling convention).
 
     With ``hoist`` the nodes of :func:`hoisted_nodes` are read from
@@ -219,7 +234,7 @@ def tape_c_body(f: ca.Function, calls: dict | None = None, finite_check: bool = 
     if hoist:
         for i, k in enumerate(hoisted_nodes(nodes, outs)):
             nodes[k] = (ca.OP_INPUT, (), (HOIST_ARG, i))
-    return _body(nodes, outs, calls or {}, finite_check)
+    return _body(nodes, outs, calls or {}, finite_check, loops=loops)
 
 
 def precompute_c(f: ca.Function, name: str, calls: dict | None = None) -> tuple[str, int]:
@@ -244,7 +259,8 @@ def precompute_c(f: ca.Function, name: str, calls: dict | None = None) -> tuple[
             + body + "\n}", len(hoisted))
 
 
-def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> str:
+def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None,
+          loops: bool = False) -> str:
     """The statements of tape_c_body for prepared nodes/outputs; ``inp(i, j)`` and
     ``out(i, j)`` name an input and an output element (default arg[i][j], res[i][j]).
 
@@ -266,6 +282,11 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> s
     are reused once their value is dead (linear scan, one pool for reals, one for
     ints), as CasADi does: a thousand single-use names cost the compiler nothing but
     make cppcheck's value-flow analysis about 8x slower.
+
+    With ``loops`` the repeated statements of the tape's largest family (codegen/tape_loops.py
+    plan: the W_hat update (41) with its accumulation, per element) are emitted as C loops
+    of constant trip count, each element the same statements on the same operands; the rest
+    of the tape as above.
     """
     inp = inp or (lambda i, j: f"arg[{i}][{j}]")
     out = out or (lambda i, j: f"res[{i}][{j}]")
@@ -279,11 +300,30 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> s
             a = nodes[a][1][0]
         return a
 
+    lps = tape_loops.plan(nodes, outs, live, virtual, is_bool, not_of_bool) if loops else []
     stores = {}
     for i, j, k in outs:  # each output is stored right after it is computed (short live ranges)
         stores.setdefault(base(k), []).append((i, j, k))
     deps = {k: list(dict.fromkeys(base(a) for a in nodes[k][1] if base(a) not in virtual))
             for k in live if k not in virtual}
+    loop_at, arr_names, arr_stores = {}, {}, {}
+    if lps:  # each loop's statements become one pseudo-node, after every node it reads
+        looped = set().union(*(lp.nodes() for lp in lps))
+        reads = set()
+        for n, lp in enumerate(lps):
+            key = max(lp.nodes())
+            loop_at[key] = lp
+            r = {base(k) for k in lp.reads()} - virtual
+            deps[key] = sorted(r)
+            reads |= r
+            arr_names[key] = [f"t{n}_{a}" for a in range(len(lp.arrays))]
+            for a, ks in enumerate(lp.arrays):
+                for e, k in enumerate(ks):
+                    arr_stores.setdefault(k, []).append((arr_names[key][a], e))
+        stores = {k: v for k, v in stores.items() if k not in looped}
+        kept = [k for _, _, k in outs if base(k) not in looped]
+        live = _live_from(nodes, kept + sorted(reads), looped) | set(loop_at)
+        deps = {k: d for k, d in deps.items() if k in live}
     order = _schedule(live, deps)
     pos = {k: n for n, k in enumerate(order)}
     last = {}
@@ -320,52 +360,69 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None) -> s
         if base(k) in virtual:
             lines.append(f"  {out(i, j)}={real(k)};")
     for k in order:
+        if k in loop_at:
+            lines += tape_loops.loop_c(loop_at[k], arr_names[k], real, truth,
+                                       lambda op, a, re, tr: _expr(op, a, re, tr, calls), finite_check)
+            for x in deps[k]:
+                if last.get(x) == pos[k]:
+                    free[is_bool[x]].append(names[x])
+            continue
         op, a, extra = nodes[k]
-        if op in _BIN:
-            e = f"({real(a[0])}{_BIN[op]}{real(a[1])})"
-        elif op == ca.OP_NEG:
-            e = f"(-{real(a[0])})"
-        elif op == ca.OP_TWICE:
-            e = f"(2.*{real(a[0])})"
-        elif op in calls:
-            e = f"{calls[op]}({real(a[0])})"
-        elif op in _CALL1:
-            e = f"{_CALL1[op]}({real(a[0])})"
-        elif op in _MINMAX:  # a compare and a select, no libm call (NaN: see _MINMAX)
-            x, y = real(a[0]), real(a[1])
-            e = f"({x}{_MINMAX[op]}{y}?{x}:{y})"
-        elif op in (ca.OP_LT, ca.OP_LE):
-            e = f"({real(a[0])}{_BOOL_OPS[op]}{real(a[1])})"
-        elif op in (ca.OP_EQ, ca.OP_NE):  # -Wfloat-equal: x == y as x >= y && x <= y
-            eq = f"({real(a[0])}>={real(a[1])} && {real(a[0])}<={real(a[1])})"
-            e = eq if op == ca.OP_EQ else f"(!{eq})"
-        elif op == ca.OP_NOT:  # of a real (a negated comparison is inlined, see truth())
-            e = f"({real(a[0])}>=0 && {real(a[0])}<=0)"
-        elif op in (ca.OP_AND, ca.OP_OR):
-            e = f"({truth(a[0])}{_BOOL_OPS[op]}{truth(a[1])})"
-        elif op == ca.OP_IF_ELSE_ZERO:
-            e = f"({truth(a[0])}?{real(a[1])}:0)"
-        elif op == _SELECT:
-            e = f"({truth(a[0])}?{real(a[1])}:{real(a[2])})"
-        else:
-            raise ValueError(f"tape emitter: unsupported CasADi operation {op}")
+        e = _expr(op, a, real, truth, calls)
         for x in deps[k]:  # operands dead after this node free their local first
             if last.get(x) == pos[k]:
                 free[is_bool[x]].append(names[x])
         allocate(k)
         lines.append(f"  {name(k)}={e};")
         lines += [f"  {out(i, j)}={real(o)};" for i, j, o in stores.get(k, [])]
+        lines += [f"  {a}[{e}]={name(k)};" for a, e in arr_stores.get(k, [])]
         if finite_check and k in stores and not is_bool[k]:
             lines.append(f"  z*={name(k)};")
         if k not in last:  # only stored: dead now
             free[is_bool[k]].append(names[k])
     head = _decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True])
+    if lps:
+        head.append(f"  int {tape_loops.LOOP_VAR};")
+        head += [f"  casadi_real {n}[{len(loop_at[k].elements)}];" for k in loop_at for n in arr_names[k]]
     if finite_check:
         head.append("  casadi_real z=0.;")
     return "\n".join(head + lines)
 
 
-def emit_kernel(dump: str, f: ca.Function, real: str = "double", precompute: str | None = None) -> str:
+def _expr(op, a, real, truth, calls: dict) -> str:
+    """C expression of one tape operation on operands ``a`` (``real``/``truth`` print an
+    operand as a real or as a C truth value)."""
+    if op in _BIN:
+        return f"({real(a[0])}{_BIN[op]}{real(a[1])})"
+    if op == ca.OP_NEG:
+        return f"(-{real(a[0])})"
+    if op == ca.OP_TWICE:
+        return f"(2.*{real(a[0])})"
+    if op in calls:
+        return f"{calls[op]}({real(a[0])})"
+    if op in _CALL1:
+        return f"{_CALL1[op]}({real(a[0])})"
+    if op in _MINMAX:  # a compare and a select, no libm call (NaN: see _MINMAX)
+        x, y = real(a[0]), real(a[1])
+        return f"({x}{_MINMAX[op]}{y}?{x}:{y})"
+    if op in (ca.OP_LT, ca.OP_LE):
+        return f"({real(a[0])}{_BOOL_OPS[op]}{real(a[1])})"
+    if op in (ca.OP_EQ, ca.OP_NE):  # -Wfloat-equal: x == y as x >= y && x <= y
+        eq = f"({real(a[0])}>={real(a[1])} && {real(a[0])}<={real(a[1])})"
+        return eq if op == ca.OP_EQ else f"(!{eq})"
+    if op == ca.OP_NOT:  # of a real (a negated comparison is inlined, see truth())
+        return f"({real(a[0])}>=0 && {real(a[0])}<=0)"
+    if op in (ca.OP_AND, ca.OP_OR):
+        return f"({truth(a[0])}{_BOOL_OPS[op]}{truth(a[1])})"
+    if op == ca.OP_IF_ELSE_ZERO:
+        return f"({truth(a[0])}?{real(a[1])}:0)"
+    if op == _SELECT:
+        return f"({truth(a[0])}?{real(a[1])}:{real(a[2])})"
+    raise ValueError(f"tape emitter: unsupported CasADi operation {op}")
+
+
+def emit_kernel(dump: str, f: ca.Function, real: str = "double", precompute: str | None = None,
+                loops: bool = False) -> str:
     """CasADi's dump with the body of its tape function replaced by :func:`tape_c_body`.
 
     The kernel returns 0, or 1 if a computed output is not finite (CasADi's
@@ -380,7 +437,7 @@ def emit_kernel(dump: str, f: ca.Function, real: str = "double", precompute: str
     calls = cgen_f32.GENERATED if real == "float" else {}
     ret = "\n  return z<=0. ? 0 : 1;\n}"
     pre, n = precompute_c(f, precompute, calls) if precompute else ("", 0)
-    text = dump[:m.start(2)] + tape_c_body(f, calls, True, hoist=n > 0) + ret + (
+    text = dump[:m.start(2)] + tape_c_body(f, calls, True, hoist=n > 0, loops=loops) + ret + (
         "\n\n" + pre if pre else "") + dump[m.end(3):]
     if n:
         text, k = re.subn(r"(if ?\(sz_arg\) \*sz_arg = )(\d+);",

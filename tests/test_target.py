@@ -468,20 +468,34 @@ def test_static_bound_covers_every_traced_controller_step(tmp_path, toolchain):
     S = pil.setup(cfg)
     traced = target_report.traced_cycles(elf, pil.replay_input(S, target_report.count_vectors(S)))
     assert len(traced) == target_report.N_COUNT_VECTORS
-    up, lo = target_report.static_bounds(elf)
+    # the kernel's loops (codegen/tape_loops.py), bounded by the trip counts the C records
+    loops = target_report.kernel_loop_bounds(gen_c)
+    assert loops == {"piezo_ctrl_kernel_f32_f0": [2, 3]}
+    with pytest.raises(target_report.StaticBoundError, match="loop"):
+        target_report.static_bounds(elf)
+    headers = {}
+    up, lo = target_report.static_bounds(elf, loop_bounds=loops, headers=headers)
+    assert sorted(headers.values()) == [2, 3]  # rotated loops: the header runs once per trip
+    target_report._check_loop_headers(traced, headers)  # and so often on every traced call
+    with pytest.raises(target_report.StaticBoundError, match="executions traced"):
+        target_report._check_loop_headers(traced, {h: n + 1 for h, n in headers.items()})
     assert up >= max(t["upper"] for t in traced) and lo >= max(t["pipelined"] for t in traced)
-    assert lo <= up and up == target_report.static_wcet(elf)
-    assert lo == target_report.static_wcet(elf, pipelined=True)
+    assert lo <= up and up == target_report.static_wcet(elf, loop_bounds=loops)
+    assert lo == target_report.static_wcet(elf, pipelined=True, loop_bounds=loops)
+    # a bound of one trip more costs at least one more iteration of either loop
+    more = target_report.static_bounds(elf, loop_bounds={k: [n + 1 for n in v] for k, v in loops.items()})
+    assert more[0] > up + 100
     # the bound charges each callee's own bound at its call: step >= kernel >= tanh
     kernel = next(n for _, _, n in target._function_table(elf)[1] if n.startswith("piezo_ctrl_kernel_f32"))
-    assert up > target_report.static_wcet(elf, kernel) > 13 * target_report.static_wcet(elf, "piezo_ctrl_tanhf")
+    assert up > target_report.static_wcet(elf, kernel, loop_bounds=loops) > \
+        13 * target_report.static_wcet(elf, "piezo_ctrl_tanhf")
     with pytest.raises(target_report.StaticBoundError, match="loop"):
         target_report.static_bounds(elf, "piezo_ctrl_init_f32")  # copy loops over the parameters
     # every placement of codegen/target/memory.py: the static bound covers the traces under
     # the same stalls, and a placement with more stalls never costs less
     from piezoctl.codegen.target import memory
 
-    bounds = {m.name: target_report.static_bounds(elf, target_report.STEP, m) for m in memory.PLACEMENTS}
+    bounds = {m.name: target_report.static_bounds(elf, target_report.STEP, m, loops) for m in memory.PLACEMENTS}
     for m in memory.PLACEMENTS:
         assert bounds[m.name][0] >= max(t["mem"][m.name] for t in traced), m.name
         assert bounds[m.name][1] <= bounds[m.name][0]
@@ -520,6 +534,7 @@ def test_memory_model_charges_lines_words_and_double_registers():
 STATIC_C = r"""
 #include <stdio.h>
 float loop_sum(const float *x, int n);
+float fixed_sum(const float *x);
 float via_pointer(float (*f)(float), float x);
 float plain(float x);
 
@@ -528,6 +543,15 @@ float loop_sum(const float *x, int n)
     float s = 0.0f;
     int i;
     for (i = 0; i < n; ++i) s += x[i];
+    return s;
+}
+
+/* a constant trip count, as the generated kernel's loops (codegen/tape_loops.py) */
+float fixed_sum(const float *x)
+{
+    float s = 0.0f;
+    int i;
+    for (i = 0; i < 5; i++) s += x[i] * x[i];
     return s;
 }
 
@@ -540,7 +564,8 @@ int main(void)
     static volatile float v[4] = {1.0f, 2.0f, 3.0f, 4.0f};
     float x[4] = {v[0], v[1], v[2], v[3]};
     float (*volatile fp)(float) = plain;
-    printf("%d\n", (int)(loop_sum(x, (int)v[3]) + via_pointer(fp, x[0]) + plain(x[1])));
+    float y[5] = {v[0], v[1], v[2], v[3], v[0]};
+    printf("%d\n", (int)(loop_sum(x, (int)v[3]) + via_pointer(fp, x[0]) + plain(x[1]) + fixed_sum(y)));
     return 0;
 }
 """
@@ -557,6 +582,17 @@ def test_static_bound_refuses_loops_and_indirect_branches(tmp_path, toolchain):
         target_report.static_bounds(elf, "via_pointer")
     up, lo = target_report.static_bounds(elf, "plain")  # branches only: bounded
     assert 5 < lo <= up < 60
+    # a loop with the bound of its C loop: each trip more costs one iteration more
+    with pytest.raises(target_report.StaticBoundError, match="loop"):
+        target_report.static_bounds(elf, "fixed_sum")
+    with pytest.raises(target_report.StaticBoundError, match="against 2 loop"):
+        target_report.static_bounds(elf, "fixed_sum", loop_bounds={"fixed_sum": [5, 5]})
+    headers = {}
+    b5 = target_report.static_bounds(elf, "fixed_sum", loop_bounds={"fixed_sum": [5]}, headers=headers)
+    b6 = target_report.static_bounds(elf, "fixed_sum", loop_bounds={"fixed_sum": [6]})
+    assert list(headers.values()) in ([5], [6])  # test at the bottom, or at the top
+    iteration = b6[0] - b5[0]
+    assert 5 <= iteration < 30 and b5[0] > 4 * iteration
 
 
 VENEER_C = r"""

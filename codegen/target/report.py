@@ -248,6 +248,7 @@ def traced_cycles(elf: Path, stdin: bytes, func: str = STEP) -> list[int]:
             cur, caller, prev_k = {"upper": 0, "pipelined": 0, "mix": {}}, owner(prev), ""
             size0 = dis.get(pc, ("", "", 2))[2]
             cur["mem"] = {mem.name: memory.fetch_stall(mem, pc, size0, True) for mem in memory.PLACEMENTS}
+            cur["visits"] = {}
         if cur is not None:
             if owner(pc) == caller:
                 calls.append(cur)
@@ -265,6 +266,7 @@ def traced_cycles(elf: Path, stdin: bytes, func: str = STEP) -> list[int]:
                                                            nsize)
                 key = k + (" taken" if k == "branch" and taken else "")
                 cur["mix"][key] = cur["mix"].get(key, 0) + 1
+                cur["visits"][pc] = cur["visits"].get(pc, 0) + 1
                 prev_k = k
         if not veneer(owner(pc)):  # a long-branch veneer (call into .ramfunc) belongs to its caller
             prev = pc
@@ -314,7 +316,8 @@ def _control(mnemonic: str, operands: str) -> tuple[str | None, bool, int | None
     return None, False, None
 
 
-def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_WAIT) -> tuple[int, int]:
+def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_WAIT,
+                  loop_bounds: dict | None = None, headers: dict | None = None) -> tuple[int, int]:
     """Longest path in cycles through ``root`` and its callees, from the disassembly of
     the linked ELF: (upper, pipelined), under the same per-instruction models as the
     trace (``_cycles``, ``_cycles_pipelined``). Every conditional branch contributes the
@@ -327,7 +330,13 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
     or control leaving a function other than by call, return or tail call. ``mem`` adds
     the stalls of a code placement (codegen.target.memory): each instruction's own, and
     the fetch of its successor, sequential or branched to (a call's callee entry and the
-    instruction after a call count as branched to)."""
+    instruction after a call count as branched to).
+
+    ``loop_bounds`` {C function: [trip count of each of its loops, in source order]} (the
+    generated kernel's constant-trip loops: codegen/tape_loops.py, ``kernel_loop_bounds``)
+    admits loops in the ELF functions compiled from that C function (its name, or it with a
+    gcc clone suffix: ".constprop.0"): see ``_loop_plan``; ``headers``, if given, receives
+    {header address: executions per call} of every loop admitted."""
     elf = Path(elf)
     _, funcs = target._function_table(elf)
     by_name = {n: (a, s) for a, s, n in funcs}
@@ -369,6 +378,8 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
 
 
         # edges[a] = [(taken, successor or None, callee or None)]
+        bounds_here = (loop_bounds or {}).get(name.split(".")[0])
+        back: list[tuple[int, int]] = []
         edges, order, state, stack = {}, [], {}, [(a0, 0)]
         while stack:  # iterative DFS: post-order for the DP, grey nodes detect loops
             a, i = stack.pop()
@@ -405,14 +416,24 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
                 stack.append((a, i + 1))
                 s = succs[i]
                 if state.get(s) == 1:
-                    raise StaticBoundError(f"{name}: loop at {s:#x}: no static bound without a loop bound")
+                    if bounds_here is None:
+                        raise StaticBoundError(f"{name}: loop at {s:#x}: no static bound without a loop bound")
+                    back.append((a, s))
+                    continue
                 if s not in state:
                     stack.append((s, 0))
             else:
                 state[a] = 2
                 order.append(a)
+        loops = _loop_plan(name, edges, back, bounds_here) if back or bounds_here else {}
+        if headers is not None:
+            headers.update({h: n for h, (n, _) in loops.items()})
+        back_set = set(back)
         up: dict[int, int] = {}
         lo: dict[tuple[int, bool], int] = {}
+        # per loop, the longest way from a body node to its back edge, taken: one iteration
+        it_up: dict[int, dict[int, int]] = {h: {} for h in loops}
+        it_lo: dict[int, dict[int, int]] = {h: {} for h in loops}
         for a in order:  # successors first
             m, o, _ = dis[a]
             k = _klass(m, o)
@@ -422,6 +443,15 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
                 c_mem = _mem_cost(mem, m, o, k, a, dis[a][2], taken, s, dis[s][2] if s in dis else 2,
                                   by_branch=taken or callee is not None)
                 cu, cl = bound(callee) if callee else (0, 0)
+                c_lo = max(_cycles_pipelined(k, c_up, taken, p) for p in ("", "load"))
+                for h, (_, body) in loops.items():  # one iteration: to the back edge, inside the body
+                    if a in body and ((a, s) in back_set and s == h or s in it_up[h]):
+                        more_up = it_up[h][s] if (a, s) not in back_set else 0
+                        more_lo = it_lo[h][s] if (a, s) not in back_set else 0
+                        it_up[h][a] = max(it_up[h].get(a, 0), c_up + c_mem + cu + more_up)
+                        it_lo[h][a] = max(it_lo[h].get(a, 0), c_lo + c_mem + cl + more_lo)
+                if (a, s) in back_set:
+                    continue  # the loop's repetitions are charged at its header
                 after_ls = k in ("load", "store") and callee is None
                 rest_up = up[s] if s is not None else 0
                 rest_lo = lo[(s, after_ls)] if s is not None else 0
@@ -429,6 +459,10 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
                 for prev_ls in (False, True):
                     c_lo = _cycles_pipelined(k, c_up, taken, "load" if prev_ls else "")
                     best_lo[prev_ls] = max(best_lo[prev_ls], c_lo + c_mem + cl + rest_lo)
+            if a in loops:  # executions - 1 whole iterations, then the way out
+                n = loops[a][0] - 1
+                best_up += n * it_up[a][a]
+                best_lo = [b + n * it_lo[a][a] for b in best_lo]
             up[a] = best_up
             lo[(a, False)], lo[(a, True)] = best_lo
         active.pop()
@@ -439,10 +473,86 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
     return bound(root)
 
 
-def static_wcet(elf: Path, root: str = STEP, pipelined: bool = False) -> int:
+def _loop_plan(name: str, edges: dict, back: list, trips: list | None) -> dict:
+    """{header: (executions per entry, body)} of the natural loops of one function, each
+    bounded by the trip count of the C loop it is compiled from, or StaticBoundError.
+
+    The C loops have a constant trip count and no other exit (codegen/tape_loops.py), so a
+    compiled loop repeats at most that often. Required of the disassembly: one loop per C
+    loop (matched in address order, the order gcc lays out independent loops in), one back
+    edge each, no loop inside another, entered only through its header, and left either
+    only from the block of its back edge (the loop rotated to test at the bottom: the header
+    runs once per iteration, ``trips`` times) or only from its header (test at the top: the
+    header runs ``trips + 1`` times). The cycle count of every path through the body is
+    bounded per iteration: a loop costs (executions - 1) x its longest iteration + its
+    longest way out (static_bounds). The executions per call are checked on the trace too
+    (_check_loop_headers)."""
+    headers = sorted({h for _, h in back})
+    if trips is None or len(headers) != len(trips) or len(back) != len(headers):
+        raise StaticBoundError(f"{name}: {len(back)} loop back edge(s) at {[hex(h) for h in headers]} against "
+                               f"{0 if trips is None else len(trips)} loop(s) of the C source")
+    preds: dict[int, list[int]] = {}
+    for a, es in edges.items():
+        for _, s, _ in es:
+            if s is not None:
+                preds.setdefault(s, []).append(a)
+    out = {}
+    for (tail, h), n in zip(sorted(back, key=lambda e: e[1]), trips):
+        body, todo = {h}, [tail]
+        while todo:  # the natural loop: what reaches the back edge without passing the header
+            a = todo.pop()
+            if a not in body:
+                body.add(a)
+                todo += preds.get(a, [])
+        if any(p not in body for a in body - {h} for p in preds.get(a, [])):
+            raise StaticBoundError(f"{name}: loop at {h:#x} is entered other than through its header")
+        exits = {a for a in body for _, s, c in edges[a] if s is None or s not in body}
+        if exits == {tail}:
+            out[h] = (n, body)
+        elif len(exits) == 1 and _straight(edges, h, next(iter(exits))):
+            out[h] = (n + 1, body)
+        else:
+            raise StaticBoundError(f"{name}: loop at {h:#x} is left from {[hex(a) for a in sorted(exits)]}")
+    bodies = list(out.values())
+    if any(b1 & b2 for i, (_, b1) in enumerate(bodies) for _, b2 in bodies[i + 1:]):
+        raise StaticBoundError(f"{name}: nested or overlapping loops")
+    return out
+
+
+def _check_loop_headers(traced: list, headers: dict) -> None:
+    """Every traced call runs each admitted loop's header as often as the bound says."""
+    for t in traced:
+        if "visits" not in t:
+            continue
+        for h, n in headers.items():
+            if t["visits"].get(h, 0) != n:
+                raise StaticBoundError(f"loop at {h:#x}: {t['visits'].get(h, 0)} executions traced, bound {n}")
+
+
+def _straight(edges: dict, a: int, x: int, limit: int = 64) -> bool:
+    """True if control flows from a to x through single successors (the header's block)."""
+    for _ in range(limit):
+        if a == x:
+            return True
+        es = edges.get(a, [])
+        if len(es) != 1 or es[0][2] is not None or es[0][1] is None:
+            return False
+        a = es[0][1]
+    return False
+
+
+def kernel_loop_bounds(gen_c: Path) -> dict:
+    """{the float kernel's C function: its loops' trip counts} as the generated C records them
+    (codegen/tape_loops.py)."""
+    from ..tape_loops import recorded_trips
+
+    return {"piezo_ctrl_kernel_f32_f0": recorded_trips((Path(gen_c) / "piezo_ctrl_f32.c").read_text())}
+
+
+def static_wcet(elf: Path, root: str = STEP, pipelined: bool = False, loop_bounds: dict | None = None) -> int:
     """Static longest path of ``root`` in cycles (see static_bounds): upper estimate,
     or the pipelined one."""
-    return static_bounds(elf, root)[1 if pipelined else 0]
+    return static_bounds(elf, root, loop_bounds=loop_bounds)[1 if pipelined else 0]
 
 
 def _rate(cycles_per_step: float) -> float:
@@ -490,10 +600,13 @@ def _measure_variant(gen_c: Path, work: Path, opt: str, stdin: bytes) -> dict:
         traced = [{"upper": c * ASSUMED_CPI, "pipelined": c * ASSUMED_CPI, "mix": {}} for c in counts]
     worst = int(np.argmax(counts))
     placements = {}
+    loops = kernel_loop_bounds(gen_c)
     try:
-        static_up, static_lo, static_note = *static_bounds(elf, STEP), ""
+        headers: dict = {}
+        static_up, static_lo, static_note = *static_bounds(elf, STEP, loop_bounds=loops, headers=headers), ""
+        _check_loop_headers(traced, headers)
         for mem in memory.PLACEMENTS:
-            up, lo = static_bounds(elf, STEP, mem)
+            up, lo = static_bounds(elf, STEP, mem, loops)
             placements[mem.name] = {
                 "static_upper": up, "static_pipelined": lo,
                 "traced_upper_max": max((t["mem"][mem.name] for t in traced if "mem" in t), default=float("nan")),

@@ -57,8 +57,10 @@ def _static_lines(rep: R.TargetReport) -> list[str]:
         f"({rep.static_rate_hz / 1e3:.1f} kHz), {rep.static_cycles_pipelined:.0f} pipelined "
         f"({R._rate(rep.static_cycles_pipelined) / 1e3:.1f} kHz); the more conservative of the static and "
         f"the traced upper estimates is the {rep.rate_basis} ({rec:.0f}). Conditional (IT-block) "
-        f"instructions are charged as executed; a loop, recursion or an indirect branch would make the "
-        f"analysis refuse.",
+        f"instructions are charged as executed. The kernel's loops (codegen/tape_loops.py: constant trip "
+        f"counts, recorded in the C) are each charged (executions - 1) x their longest iteration + their "
+        f"longest way out, the executions checked on every traced call; any other loop, recursion or an "
+        f"indirect branch would make the analysis refuse.",
     ]
 
 
