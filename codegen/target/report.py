@@ -425,7 +425,7 @@ def static_bounds(elf: Path, root: str = STEP, mem: memory.Memory = memory.ZERO_
             else:
                 state[a] = 2
                 order.append(a)
-        loops = _loop_plan(name, edges, back, bounds_here) if back or bounds_here else {}
+        loops = _loop_plan(name, edges, back, bounds_here) if back else {}  # none left: nothing to bound
         if headers is not None:
             headers.update({h: n for h, (n, _) in loops.items()})
         back_set = set(back)
