@@ -10,7 +10,7 @@ shared library per (config structure, plant model), cached by a hash of its sour
   band alone, and a C branch picks one kernel per sample (``_directional_plant_files``).
   The generated ``piezo_plant_f64.c`` evaluates both sweeps over all three regions at
   every RK4 stage and then selects; the chosen kernel gives the same values (the
-  docstring says why) at about a third of the instructions (docs/performance.md).
+  docstring says why) with one sweep instead of two.
   Another hysteresis model is emitted here from its symbolic plant step the same way the
   generator emits the Duhem one; the Prandtl-Ishlinskii step twice, with and without the
   plays' switch times in its RK4 grid, and a C branch on the count of plays switching inside

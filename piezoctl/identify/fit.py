@@ -3,8 +3,9 @@ validation on loops the fit did not see, and the linear baseline.
 
 The fit minimizes sum (y_model - y_measured)^2 over the kept samples
 (``record.segment``) with ``scipy.optimize.least_squares`` (trust-region
-reflective, bounds, x_scale from the bounds) and the CasADi forward-sensitivity
-Jacobian (``models.Simulator``). The model always runs over the whole record from
+reflective, bounds, ``x_scale="jac"``) and the CasADi forward-sensitivity
+Jacobian (``models.Simulator``); a Prandtl-Ishlinskii model, linear in its weights, by
+``scipy.optimize.nnls``. The model always runs over the whole record from
 rest at the first sample; leaving samples out only removes their residuals.
 
 Standard errors: s^2 (J^T J)^-1 at the optimum, s^2 = RSS/(n - p). The residuals
