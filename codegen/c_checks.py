@@ -263,6 +263,8 @@ def state_rows(M, init_fields) -> list[tuple]:
                                                         for b in (chk.lo, chk.hi)):
             continue
         f = chk.field[len("init."):]
+        if f not in Lx.slices():  # a state of another formulation (kappa_ff, kappa_ffd: the sampled one)
+            continue
         sx = Lx.index(f)
         for i in range(sx.stop - sx.start):
             res = Lx.index(f + "_res").start + i if f in SPLIT else None

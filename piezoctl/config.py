@@ -76,17 +76,18 @@ SCHEMA: dict[str, dict[str, object]] = {
     },
     "gains": {
         "lambda_p": F, "k_pd": F, "k_b": F, "eta": F, "gamma": F, "beta": F,
-        "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F, "young_weight": F,
+        "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F, "young_weight": F, "gamma_ff": F, "gamma_ffd": F,
     },
     "controller": {"formulation": ("str", ("paper", "sampled")), "velocity_bandwidth": F},
     "observer": {"kind": ("str", ("paper", "plant-model")), "bandwidth": F},
     "bounds": {
         "a_min": F, "a_max": F, "theta_p_min": F3, "theta_p_max": F3,
         "K_a_hat_min": F, "K_a_hat_max": F, "W_1N": F, "eps_1N": F, "M_tau": F,
+        "kappa_ff_min": F, "kappa_ff_max": F, "kappa_ffd_min": F, "kappa_ffd_max": F,
     },
     "initial": {
         "y_hat": F, "tau_hat": F, "theta_p_hat": F3, "mu_hat": F, "K_a_hat": F,
-        "W_hat": F, "v": F, "y": F, "y_dot": F, "tau_pr": F,
+        "W_hat": F, "v": F, "y": F, "y_dot": F, "tau_pr": F, "kappa_ff": F, "kappa_ffd": F,
     },
     "reference": {"amplitude": F, "frequency_hz": F},
     "simulation": {"duration": F, "rtol": F, "atol": F, "substeps": I},

@@ -107,6 +107,13 @@ _M, _B, _K, _C = (1e-6, 1e3), (0.0, 1e6), (1e-3, 1e9), (1e-4, 1e4)  # plant rang
 #: the largest theta_p = [m/(kc), b/(kc), 1/c] over the plant ranges
 _THETA_HI = (_M[1] / (_K[0] * _C[0]), _B[1] / (_K[0] * _C[0]), 1.0 / _C[0])
 
+#: the reference feedforward's gains (V per µm of y_d, V s per µm/s of y_d'): at most the inverse
+#: of the smallest piezo gain plant.c (for kappa_ffd: a lead of at most 1 s on it); either sign
+#: (they supply what the loop's own feedforward leaves, or remove an excess)
+_KAPPA_MAX = 1.0 / _C[0]
+_KAPPA_WHY = "a feedforward gain in V/µm, |kappa| <= 1/min plant.c"
+_KAPPAD_WHY = "a feedforward gain in V s/µm, |kappa_d| <= 1 s/min plant.c"
+
 RULES: dict[str, Rule] = {r.key: r for r in [
     # plant (18), units as printed
     _f("plant.m", "[]", *_M, "kg", "a moving mass from 1 mg to 1 t"),
@@ -143,6 +150,10 @@ RULES: dict[str, Rule] = {r.key: r for r in [
     _gain("L2", lo_open=False, why="a gain; 0 switches the term off"),
     _gain("Gamma"), _gain("k_p1", lo_open=False, why="leakage; 0 switches it off"),
     _f("gains.young_weight", "(]", 0.0, GAIN_MAX, why="Young's weight eps; positive"),
+    _gain("gamma_ff", lo_open=False, unit="V/µm^3",
+          why="gain of the sampled formulation's feedforward law (FF) on y_d'; 0 switches it off"),
+    _gain("gamma_ffd", lo_open=False, unit="V s^2/µm^3",
+          why="gain of the sampled formulation's feedforward law (FF) on y_d''; 0 switches it off"),
     # controller: the paper's formulation or the sampled-data one (symbolic/sampled.py)
     Rule("controller.formulation", "str", choices=("paper", "sampled")),
     _f("controller.velocity_bandwidth", "(]", 0.0, GAIN_MAX, "rad/s",
@@ -165,6 +176,10 @@ RULES: dict[str, Rule] = {r.key: r for r in [
     _f("bounds.W_1N", "(]", 0.0, GAIN_MAX),
     _f("bounds.eps_1N", "[]", 0.0, GAIN_MAX),
     _f("bounds.M_tau", "(]", 0.0, STATE_MAX, "V"),
+    _f("bounds.kappa_ff_min", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V/µm", _KAPPA_WHY, field="kappa_ff_min"),
+    _f("bounds.kappa_ff_max", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V/µm", _KAPPA_WHY, field="kappa_ff_max"),
+    _f("bounds.kappa_ffd_min", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V s/µm", _KAPPAD_WHY, field="kappa_ffd_min"),
+    _f("bounds.kappa_ffd_max", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V s/µm", _KAPPAD_WHY, field="kappa_ffd_max"),
     # initial
     _state("initial.y_hat", "µm", "a position", "init.y_hat"),
     _state("initial.tau_hat", "V", "a hysteresis state, in units of v", "init.tau_hat"),
@@ -177,6 +192,8 @@ RULES: dict[str, Rule] = {r.key: r for r in [
     _state("initial.y", "µm", "a position"),
     _state("initial.y_dot", "µm/s", "a velocity", hi=RATE_MAX),
     _state("initial.tau_pr", "V", "a hysteresis state, in units of v"),
+    _f("initial.kappa_ff", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V/µm", _KAPPA_WHY, field="init.kappa_ff"),
+    _f("initial.kappa_ffd", "[]", -_KAPPA_MAX, _KAPPA_MAX, "V s/µm", _KAPPAD_WHY, field="init.kappa_ffd"),
     # reference
     _f("reference.amplitude", "(]", 0.0, STATE_MAX, "µm"),
     _f("reference.frequency_hz", "(]", 0.0, 1e6, "Hz"),
@@ -238,12 +255,16 @@ CROSS: tuple[Cross, ...] = (
     Cross("bounds.a_min", "()", None, "bounds.a_max", "mu_min = a_min/a_max < 1"),
     Cross("bounds.theta_p_min", "()", None, "bounds.theta_p_max", "a box with room inside"),
     Cross("bounds.K_a_hat_min", "()", None, "bounds.K_a_hat_max", "a box with room inside"),
+    Cross("bounds.kappa_ff_min", "()", None, "bounds.kappa_ff_max", "a box with room inside"),
+    Cross("bounds.kappa_ffd_min", "()", None, "bounds.kappa_ffd_max", "a box with room inside"),
     Cross("target.v_min", "()", None, "target.v_max", "a non-empty amplifier range"),
     Cross("target.sample_period", "[]", "target.sample_period_min", "target.sample_period_max",
           "within the range init accepts"),
     Cross("initial.theta_p_hat", "[]", "bounds.theta_p_min", "bounds.theta_p_max", "start in the box"),
     Cross("initial.mu_hat", "[]", "mu_min", 1.0, "mu_hat in [a_min/a_max, 1]"),
     Cross("initial.K_a_hat", "[]", "bounds.K_a_hat_min", "bounds.K_a_hat_max", "start in the box"),
+    Cross("initial.kappa_ff", "[]", "bounds.kappa_ff_min", "bounds.kappa_ff_max", "start in the box"),
+    Cross("initial.kappa_ffd", "[]", "bounds.kappa_ffd_min", "bounds.kappa_ffd_max", "start in the box"),
     Cross("initial.v", "[]", "target.v_min", "target.v_max", "start within the amplifier"),
     Cross("reference.frequency_hz", "()", None, "nyquist", "below the Nyquist rate 1/(2 Ts)"),
     Cross("simulation.duration", "[]", "target.sample_period", None, "at least one sample of the loop"),

@@ -6,6 +6,8 @@ With S = tau_pd' + F_2_hat + r_p and tau_pe_tilde of (37):
     mu_hat'   = Proj(mu_hat,  eta*tau_pe*S)                            (42) re-derived
     K_a_hat'  = Proj(K_a_hat, gamma*mu_hat*tau_pe*S)                   (43) re-derived
     theta_p_hat' = Proj(theta_p_hat, beta*Y*r_p)                       (45)
+    kappa_ff'    = Proj(kappa_ff,  gamma_ff*y_d'*e_p)                  (FF) sampled formulation
+    kappa_ffd'   = Proj(kappa_ffd, gamma_ffd*y_d''*e_p)                (FF) sampled formulation
 
 (41): the printed "+k_p1|tau|W" makes the weights grow whenever tau_pe != 0;
 the e-modification sign is minus (paper-notes point 2).
@@ -68,6 +70,19 @@ def K_a_hat_raw_rate(tau_pe, S, mu_hat, gamma):
 def theta_p_hat_raw_rate(Y, r_p, beta):
     """Unprojected rate of (45)."""
     return beta * Y * r_p
+
+
+def feedforward_raw_rate(phi, e_p, gamma_ff):
+    """Unprojected rate of (FF): gamma_ff*phi*e_p, the gradient law of a reference feedforward gain.
+
+    The sampled formulation's command carries kappa_ff*Delta y_d + kappa_ffd*Delta y_d', i.e.
+    v_ff = kappa_ff*y_d + kappa_ffd*y_d'. Below the integral path's bandwidth omega_I the error
+    they leave is e_p ~ (K/omega_I)*(kappa_ff_tilde*y_d' + kappa_ffd_tilde*y_d'') (K: the
+    secant of the loop the reference travels; tilde: ideal minus estimate), so phi = y_d' for
+    kappa_ff and phi = y_d'' for kappa_ffd, and each converges at the rate
+    gamma_ff*K/omega_I*mean(phi^2) (docs/equations.md, "The reference feedforward (FF)").
+    """
+    return gamma_ff * phi * e_p
 
 
 def projected(theta, rho, lo, hi):

@@ -35,7 +35,7 @@ def controller_param_layout(n_sigmoid, form="paper", observer_kind="paper"):
                  "Ts", "v_min", "v_max", "dv_max"):
         L.add(name)
     if form == "sampled":
-        for name in sampled.PARAM_FIELDS:
+        for name in sampled.PARAM_FIELDS + sampled.FF_PARAM_FIELDS:
             L.add(name)
     if observer_kind == "plant-model":
         L.add("K_o")  # symbolic.plant_observer
@@ -81,12 +81,16 @@ def controller_state_layout(n_theta, discrete, effective=False, form="paper"):
     """x_ctrl (firmware: split accumulators + memory), x_ctrl_eff (same without the
     accumulator residuals: what the state means in exact arithmetic), x_ctrl_ct.
     The sampled formulation's firmware state adds its velocity estimator and the band
-    filters of (42) (adaptive_laws.MU_BAND_FIELDS)."""
+    filters of (42) (adaptive_laws.MU_BAND_FIELDS), and the gains of its reference feedforward
+    (sampled.FF_FIELDS) after v: initial-state fields, which lead the layout."""
     name = "x_ctrl_ct" if not discrete else ("x_ctrl_eff" if effective else "x_ctrl")
     L = Layout(name)
     for f, n in _split_sizes(n_theta).items():
         L.add(f, n)
     L.add("v")
+    if discrete and form == "sampled":
+        for f in sampled.FF_FIELDS:
+            L.add(f)
     if discrete and not effective:
         for f, n in _split_sizes(n_theta).items():
             L.add(f + "_res", n)
@@ -129,7 +133,8 @@ class Model:
                     K_a_hat=ini["K_a_hat"], v=ini["v"], v_acc=ini["v"], v_res=0.0, primed=0.0,
                     y_prev=0.0, y_dot_prev=0.0, ref_prev=np.zeros(3), theta_p_hat_inc=np.zeros(3),
                     y=ini["y"], y_dot=ini["y_dot"], tau_pr=ini["tau_pr"], y_est=0.0, y_dot_est=0.0,
-                    tau_pe_band=np.zeros(2), S_band=np.zeros(2))
+                    tau_pe_band=np.zeros(2), S_band=np.zeros(2),
+                    kappa_ff=ini["kappa_ff"], kappa_ffd=ini["kappa_ffd"])
         vals.update({f + "_res": np.zeros(n) for f, n in _split_sizes(self.n_theta).items()})
         vals.update(_plays_x0(self.cfg))
         return L.pack({k: vals[k] for k, _ in L.fields})
@@ -157,6 +162,8 @@ def _controller_params(cfg, V_2):
                 V_2=V_2.ravel(order="F"))
     if formulation(cfg) == "sampled":
         vals.update(omega_v=cfg["controller"]["velocity_bandwidth"])
+        vals.update({k: g[k] for k in ("gamma_ff", "gamma_ffd")})
+        vals.update({f"{k}_{e}": bnd[f"{k}_{e}"] for k in sampled.FF_FIELDS for e in ("min", "max")})
     if cfg["observer"]["kind"] == "plant-model":
         vals.update(K_o=cfg["observer"]["bandwidth"])
     return vals

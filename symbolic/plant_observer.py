@@ -43,9 +43,16 @@ import casadi as ca
 KINDS = ("paper", "plant-model")
 
 
-def tau_bar(theta_p_hat, y, y_dot, y_prev, y_dot_prev, Ts):
-    """Sample mean of tau_pr over [k-1, k] from (18)/(kc): momentum difference + trapezoid on y."""
-    return (theta_p_hat[0] * (y_dot - y_dot_prev) / Ts + theta_p_hat[1] * (y - y_prev) / Ts
+def tau_bar(theta_p_hat, y, y_dot, y_prev, y_dot_prev, Ts, inv_Ts=None):
+    """Sample mean of tau_pr over [k-1, k] from (18)/(kc): momentum difference + trapezoid on y.
+
+    inv_Ts: 1/Ts as a node of its own (sampled.reciprocal, hoisted to init in the firmware):
+    the two differences are then multiplied by it instead of divided by Ts; None divides
+    (the paper formulation's firmware, unchanged)."""
+    if inv_Ts is None:
+        return (theta_p_hat[0] * (y_dot - y_dot_prev) / Ts + theta_p_hat[1] * (y - y_prev) / Ts
+                + theta_p_hat[2] * (y + y_prev) / 2)
+    return ((theta_p_hat[0] * (y_dot - y_dot_prev) + theta_p_hat[1] * (y - y_prev)) * inv_Ts
             + theta_p_hat[2] * (y + y_prev) / 2)
 
 
@@ -64,14 +71,14 @@ def tau_hat_rate(theta_p_hat, y, y_dot, y_ddot, tau_hat, K_o):
     return K_o * (theta_p_hat[0] * y_ddot + theta_p_hat[1] * y_dot + theta_p_hat[2] * y - tau_hat)
 
 
-def firmware_increment(C, X, E, y, y_dot):
+def firmware_increment(C, X, E, y, y_dot, inv_Ts=None):
     """tau_hat[k] - tau_hat[k-1] of the update above for the firmware steps (0 when not primed).
 
     Returned as the increment, so that the split state tau_hat + tau_hat_res accumulates it
     without the rounding of tau_hat[k] itself (projection.accumulate). X: the raw firmware
     state (memory y_prev, y_dot_prev, primed); E: effective states (tau_hat, theta_p_hat);
-    C: p_ctrl with Ts and K_o.
+    C: p_ctrl with Ts and K_o; inv_Ts: as in tau_bar.
     """
-    t_bar = tau_bar(E["theta_p_hat"], y, y_dot, X["y_prev"], X["y_dot_prev"], C["Ts"])
+    t_bar = tau_bar(E["theta_p_hat"], y, y_dot, X["y_prev"], X["y_dot_prev"], C["Ts"], inv_Ts)
     inc = -ca.expm1(-C["K_o"] * C["Ts"]) * (t_bar - E["tau_hat"])
     return ca.if_else(X["primed"] > 0.5, inc, 0)

@@ -31,6 +31,13 @@ def proj_step(theta, rho, dt, lo, hi):
     return clip(theta + dt * proj_rate(theta, rho, lo, hi), lo, hi)
 
 
+def box_step(theta, inc, lo, hi):
+    """clip(theta + inc, lo, hi): for theta in [lo, hi] the same point as proj_step with
+    inc = dt*rho (where Proj zeroes an outward rate at a bound, the clip returns that bound),
+    without proj_rate's four comparisons."""
+    return clip(theta + inc, lo, hi)
+
+
 # --- Compensated accumulation (float32 firmware) --------------------------------
 #
 # In float32 an Euler increment below half an ulp of the state is lost: theta_3 ~ 1

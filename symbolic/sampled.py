@@ -25,6 +25,13 @@ the compensator's fast loop
     large k_b. The same exact (exponential) integration is used for the observer's own
     fast decays, L1 in (34) and K_pr in (35) (:func:`paper_observer_step`).
 
+the reference feedforward (FF)
+    the command's increment carries kappa_ff*Delta y_d + kappa_ffd*Delta y_d'
+    (:func:`feedforward_increment`): the inversion of the reference's secant, and its phase,
+    that the integral of r_p would otherwise supply with a lag. Both gains are adapted by the
+    projected gradient law (FF) of adaptive_laws (:func:`feedforward_gains_step`), regressors
+    y_d' and y_d''. The reference is exogenous: the term adds no path inside the loop.
+
 amplifier limits, anti-windup
     as the paper formulation's firmware (closed_loop._command): the command is clipped
     to [v_min, v_max] and to the rate limit, the accumulator is set to the clipped value
@@ -39,12 +46,20 @@ import casadi as ca
 
 from . import adaptive_laws as laws
 from . import closed_loop, compensator, plant_observer
+from .projection import box_step
 
 #: estimator states added to the firmware state (no accumulator split: the estimator is
 #: contracting, so a rounding error of one sample is forgotten at the rate omega_v)
 ESTIMATOR_FIELDS = (("y_est", 1), ("y_dot_est", 1))
 #: parameters added to p_ctrl
 PARAM_FIELDS = ("omega_v",)
+#: the reference feedforward (FF): its gains on Delta y_d and Delta y_d' (firmware states), and
+#: the laws' gains and projection boxes in p_ctrl. Not split (hi + res): an increment
+#: Ts*gamma*phi*e_p is lost in float32 only below ulp(kappa)/2, a dead zone in |e_p| of
+#: 2^-25*|kappa|/(Ts*gamma*|phi|) (5e-5 um on actuator-150V-10khz: 3e-6 of A)
+FF_FIELDS = ("kappa_ff", "kappa_ffd")
+FF_GAINS = ("gamma_ff", "gamma_ffd")
+FF_PARAM_FIELDS = FF_GAINS + tuple(f"{k}_{e}" for k in FF_FIELDS for e in ("min", "max"))
 
 
 def phi1(x):
@@ -86,8 +101,9 @@ def velocity_update(y_est, y_dot_est, y_meas, y_d_ddot, omega_v, Ts):
     unknown input the poles at exp(-omega_v*Ts) reject.
     """
     l1, l2 = velocity_gains(omega_v, Ts)
-    y_pred = y_est + Ts * y_dot_est + Ts * Ts / 2 * y_d_ddot
-    yd_pred = y_dot_est + Ts * y_d_ddot
+    dv_ref = Ts * y_d_ddot  # the velocity's predicted increment, shared by both predictions
+    y_pred = y_est + Ts * (y_dot_est + dv_ref / 2)
+    yd_pred = y_dot_est + dv_ref
     innov = y_meas - y_pred
     return y_pred + l1 * innov, yd_pred + l2 * innov
 
@@ -98,9 +114,11 @@ def tau_pe_gain(k_b, mu_hat, K_a_hat, Ts):
     Under the observer's model tau_hat' = K_a_hat*v' (+ slow terms), the increment
     mu_hat*g*tau_pe moves tau_pe by the factor 1 - mu_hat*K_a_hat*g, which with
     g = Ts*k_b*phi1(k_b*mu_hat*K_a_hat*Ts) is exp(-k_b*mu_hat*K_a_hat*Ts) in (0, 1) for
-    every Ts and k_b.
+    every Ts and k_b. Formed as -expm1(-x)/(mu_hat*K_a_hat), the same value without phi1's
+    series branch: mu_hat*K_a_hat >= mu_min*K_a_hat_min > 0 on the projection boxes, and
+    expm1 keeps the small-x end exact (g -> Ts*k_b).
     """
-    return Ts * k_b * phi1(k_b * mu_hat * K_a_hat * Ts)
+    return -ca.expm1(-k_b * mu_hat * K_a_hat * Ts) / (mu_hat * K_a_hat)
 
 
 def paper_observer_step(C, E, y, y_dot, dv, F2, Ts):
@@ -117,6 +135,24 @@ def paper_observer_step(C, E, y, y_dot, dv, F2, Ts):
     return d_y_hat, d_tau_hat
 
 
+def feedforward_increment(E, ref, ref_prev, first):
+    """kappa_ff*(y_d[k] - y_d[k-1]) + kappa_ffd*(y_d'[k] - y_d'[k-1]) of (FF) in the command's
+    increment; 0 on the first sample (no previous reference). The differences of the inputs are
+    exact in float32 for close samples."""
+    return ca.if_else(first, 0, E["kappa_ff"] * (ref[0] - ref_prev[0]) + E["kappa_ffd"] * (ref[1] - ref_prev[1]))
+
+
+def feedforward_gains_step(C, X, ref, e_p, saturated):
+    """{kappa_ff, kappa_ffd} after the projected Euler step of (FF) (projection.box_step),
+    regressors y_d' and y_d''; frozen on a saturated sample, as the compensator's adaptation."""
+    step = ca.if_else(saturated, 0, C["Ts"] * e_p)  # Ts*e_p, shared by both laws
+    out = {}
+    for name, gain, phi in zip(FF_FIELDS, FF_GAINS, (ref[1], ref[2])):
+        out[name] = box_step(X[name], laws.feedforward_raw_rate(phi, step, C[gain]), C[name + "_min"],
+                             C[name + "_max"])
+    return out
+
+
 def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="paper"):
     """One sample of the sampled formulation: (X_next dict, signals dict).
 
@@ -128,7 +164,7 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
     inv_Ts = reciprocal(Ts)
     y_m = meas[0]
     E = {k: closed_loop.effective(X, k) for k in closed_loop.SPLIT}
-    E.update(v=X["v"], primed=X["primed"])
+    E.update(v=X["v"], primed=X["primed"], **{k: X[k] for k in FF_FIELDS})
     first = X["primed"] < 0.5
     # the estimator starts on the first measurement, at rest (the plant's y' = 0 at reset)
     y_e0 = ca.if_else(first, y_m, X["y_est"])
@@ -138,7 +174,7 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
     y_dot_est = ca.if_else(first, 0, y_dot_est)
     est = ca.vertcat(y_m, y_dot_est)
     if observer_kind == "plant-model":  # tau_hat of this sample, before tau_pe (symbolic.plant_observer)
-        tau_hat_inc = plant_observer.firmware_increment(C, X, E, y_m, y_dot_est)
+        tau_hat_inc = plant_observer.firmware_increment(C, X, E, y_m, y_dot_est, inv_Ts)
         E["tau_hat"] = E["tau_hat"] + tau_hat_inc
     s = closed_loop._controller_core(C, E, y_m, y_dot_est, ref[0], ref[1], ref[2])
     d_tau_pd = ca.if_else(first, 0, closed_loop.tau_pd_increment(C, X, est, ref, E["theta_p_hat"]))
@@ -146,8 +182,10 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
     g_b = tau_pe_gain(C["k_b"], E["mu_hat"], E["K_a_hat"], Ts)
     v_dot_nn = compensator.v_dot_before_network(E["mu_hat"], g_b * inv_Ts, s["tau_pe"], t_pd_dot, s["r_p"])
     Theta, F2 = closed_loop._network(C, E, V_2, n_jump, s["tau_pd"], v_dot_nn)
-    # (39) over the sample: tau_pd' as its exact increment, k_b*tau_pe with the exact gain
-    dv_cmd = E["mu_hat"] * (d_tau_pd + g_b * s["tau_pe"] + Ts * (F2 + s["r_p"]))
+    # (39) over the sample: tau_pd' as its exact increment, k_b*tau_pe with the exact gain;
+    # plus the reference feedforward (FF)
+    dv_cmd = (E["mu_hat"] * (d_tau_pd + g_b * s["tau_pe"] + Ts * (F2 + s["r_p"]))
+              + feedforward_increment(E, ref, X["ref_prev"], first))
     v_acc, v_res, v_next, saturated = closed_loop._command(C, X, dv_cmd)
     adapt = ca.if_else(saturated, 0, 1)
     if observer_kind == "plant-model":
@@ -157,6 +195,7 @@ def controller_step(C, X, meas, ref, V_2, n_jump, observer=None, observer_kind="
     S = laws.S_signal(t_pd_dot, F2, s["r_p"])
     Xn = closed_loop.estimate_updates(C, X, E, s, Theta, S, adapt, d_y_hat, d_tau_hat,
                                       y_m if observer_kind == "plant-model" else None)
+    Xn.update(feedforward_gains_step(C, X, ref, s["e_p"], saturated))
     Xn.update(v=v_next, v_acc=v_acc, v_res=v_res, y_prev=y_m, y_dot_prev=y_dot_est, ref_prev=ref,
               primed=ca.SX(1), y_est=y_est, y_dot_est=y_dot_est)
     sig = dict(s, v=v_next, v_dot=(v_next - X["v"]) * inv_Ts, F2_hat=F2, saturated=saturated, Theta=Theta,

@@ -429,7 +429,8 @@ def test_init_checks_cover_the_parameter_struct():
     and every bound names a member or a config key."""
     from piezoctl.symbolic.model import controller_param_layout
     params = {f for f, _ in controller_param_layout(10, "sampled", "plant-model").fields} - {"V_2"}
-    init = {"init." + f for f in ("y_hat", "tau_hat", "theta_p_hat", "W_hat", "mu_hat", "K_a_hat", "v")}
+    init = {"init." + f for f in ("y_hat", "tau_hat", "theta_p_hat", "W_hat", "mu_hat", "K_a_hat", "v",
+                                  "kappa_ff", "kappa_ffd")}  # the last two: the sampled formulation's
     rows = rules.init_checks()
     assert {r.field for r in rows} == params | init
     for r in rows:
@@ -440,7 +441,9 @@ def test_init_checks_cover_the_parameter_struct():
     # the orderings the config enforces are in init too
     ordered = {(r.field, r.hi) for r in rows if isinstance(r.hi, str)}
     assert {("theta_p_min", "theta_p_max"), ("K_a_hat_min", "K_a_hat_max"), ("v_min", "v_max"),
-            ("mu_min", "mu_max"), ("init.v", "v_max"), ("init.mu_hat", "mu_max")} <= ordered
+            ("mu_min", "mu_max"), ("init.v", "v_max"), ("init.mu_hat", "mu_max"),
+            ("kappa_ff_min", "kappa_ff_max"), ("kappa_ffd_min", "kappa_ffd_max"),
+            ("init.kappa_ff", "kappa_ff_max"), ("init.kappa_ffd", "kappa_ffd_max")} <= ordered
     assert [r.group for r in rows] == sorted((r.group for r in rows),
                                              key=("GAIN", "BOUNDS", "LIMITS", "TS", "INIT").index)
 

@@ -1,6 +1,6 @@
 """The identified actuator's 10 kHz config against the sampled-data requirements it ships for:
-the worst margins over every frozen set at least the config's minimums, and the frozen loops
-stable up to 2 Ts (docs/verification.md, "The identified actuator")."""
+the worst margins over every frozen set at least the config's minimums, the frozen loops
+stable up to 2 Ts, and the tracking goal (docs/verification.md, "The identified actuator")."""
 from pathlib import Path
 
 import pytest
@@ -36,3 +36,21 @@ def test_actuator_10khz_frozen_loops_are_stable_up_to_twice_its_sample_period():
     Ts = cfg["target"]["sample_period"]
     for t in (Ts, 10 ** -3.75, 2 * Ts):
         assert loop.radius(cfg, t, 8) < 1, t
+
+
+def test_actuator_10khz_tracks_to_its_goal_over_the_last_period():
+    """The sampled loop with its pinned sensor (noise_y 0.05 um, quant_y 40 um/2^16), y' from
+    the formulation's estimator, over periods[-1] (every sample): RMS e_p <= 0.5 % and max
+    |e_p| <= 2 % of the 15 um amplitude (the reference feedforward (FF) adapted from 0), the
+    command within the amplifier, and both feedforward gains inside their boxes."""
+    from piezoctl.sim import metrics, simulate
+    cfg = piezoctl.load_config(str(CONFIG))
+    assert cfg["gains"]["gamma_ff"] > 0 and cfg["initial"]["kappa_ff"] == 0 == cfg["initial"]["kappa_ffd"]
+    res = simulate(cfg, loop="sampled", progress=None)
+    m = metrics(res)
+    A, last = cfg["reference"]["amplitude"], m["periods"][-1]
+    assert m["periods_resolution"] == "every sample" and last["t1"] == pytest.approx(cfg["simulation"]["duration"])
+    assert last["rms_e"] <= 0.005 * A and last["max_abs_e"] <= 0.02 * A, last
+    assert m["max_abs_v"] <= cfg["target"]["v_max"]
+    for k in ("kappa_ff", "kappa_ffd"):
+        assert m["adaptive"][k]["within"], (k, m["adaptive"][k])

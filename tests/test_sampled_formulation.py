@@ -54,14 +54,19 @@ def test_tau_pe_gain_is_the_exact_mode(x):
 
 
 def test_paper_layouts_unchanged_and_sampled_adds_the_estimator():
-    """The sampled firmware state adds the velocity estimator and the band filters of (42)."""
+    """The sampled firmware state adds the reference feedforward's gains after v (initial-state
+    fields), the velocity estimator and the band filters of (42) at the end."""
     from piezoctl.symbolic.adaptive_laws import MU_BAND_FIELDS
     paper = piezoctl.build_model(load_config())
     samp = piezoctl.build_model(_sampled_cfg())
     fp, fs = paper.layouts["x_ctrl"].fields, samp.layouts["x_ctrl"].fields
-    assert fs[:len(fp)] == fp and fs[len(fp):] == list(sf.ESTIMATOR_FIELDS + MU_BAND_FIELDS)
+    iv = fp.index(("v", 1)) + 1
+    ff = [(f, 1) for f in sf.FF_FIELDS]
+    assert fs[:iv] == fp[:iv] and fs[iv:iv + len(ff)] == ff
+    rest = fs[iv + len(ff):]
+    assert rest[:len(fp) - iv] == fp[iv:] and rest[len(fp) - iv:] == list(sf.ESTIMATOR_FIELDS + MU_BAND_FIELDS)
     pp, ps = [f for f, _ in paper.layouts["p_ctrl"].fields], [f for f, _ in samp.layouts["p_ctrl"].fields]
-    assert [f for f in ps if f not in pp] == list(sf.PARAM_FIELDS)
+    assert [f for f in ps if f not in pp] == list(sf.PARAM_FIELDS + sf.FF_PARAM_FIELDS)
     assert "omega_v" not in pp
 
 

@@ -184,11 +184,11 @@ def _sampled_step_tape(observer):
 
 
 @pytest.mark.parametrize("observer", ["paper", "plant-model"])
-def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
+def test_sampled_step_divides_by_Ts_nowhere(observer):
     """The sampled formulation's rates multiply the parameter-only 1/Ts (symbolic.sampled.
     reciprocal), which the step reads precomputed: no division by Ts is left in the step with
-    the paper observer, and with the plant-model observer only the two of its tau_bar
-    (symbolic/plant_observer.py). CasADi rewrites x*(1/Ts) into x/Ts: a plain 1/Ts fails this."""
+    either observer (the plant-model observer's tau_bar takes the same 1/Ts,
+    symbolic/plant_observer.py). CasADi rewrites x*(1/Ts) into x/Ts: a plain 1/Ts fails this."""
     from piezoctl.symbolic import sampled
 
     M, nodes, outs = _sampled_step_tape(observer)
@@ -198,7 +198,7 @@ def test_sampled_step_divides_by_Ts_only_in_the_plant_model_observer(observer):
     live = tape._live(nodes, outs)
     step_divs = [k for k in live if nodes[k][0] == ca.OP_DIV and nodes[k][1][1] == ts and k not in hoisted
                  and not any(k in nodes[j][1] for j in hoisted)]
-    assert len(step_divs) == (0 if observer == "paper" else 2), step_divs
+    assert not step_divs, step_divs
     T = ca.SX.sym("T")
     assert str(ca.SX.sym("x") * (1 / T)) == "(x/T)"  # the rewrite the helper avoids
     f = ca.Function("r", [T], [sampled.reciprocal(T)])

@@ -17,7 +17,7 @@ tau bound (piezo and piecewise-linear Duhem, any absolutely continuous input v(t
     is sharp. For f_out > 0, B grows with max|v| over the input.
 
 closed-loop bounds of the sampled loop (``closed_loop_bounds``): exact for v
-    (clip), theta_p_hat / mu_hat / K_a_hat (projection box), tau_pr (tau bound on
+    (clip), theta_p_hat / mu_hat / K_a_hat / kappa_ff, kappa_ffd (projection box), tau_pr (tau bound on
     [v_min, v_max]), BIBO for y, y' (L1 norm of the plant's impulse response from
     the plant block's exact Jacobian), e-modification ball for W_hat.
 
@@ -253,6 +253,9 @@ def projection_boxes(M, p_ctrl=None):
     C = M.layouts["p_ctrl"].unpack(M.p_ctrl if p_ctrl is None else p_ctrl)
     box = dict(theta_p_hat=(C["theta_p_min"], C["theta_p_max"]),
                mu_hat=(C["mu_min"], C["mu_max"]), K_a_hat=(C["K_a_hat_min"], C["K_a_hat_max"]))
+    for k in ("kappa_ff", "kappa_ffd"):  # the sampled formulation's reference feedforward gains (FF)
+        if k + "_min" in C:
+            box[k] = (C[k + "_min"], C[k + "_max"])
     return {k: (np.atleast_1d(lo).astype(float), np.atleast_1d(hi).astype(float)) for k, (lo, hi) in box.items()}
 
 
@@ -404,9 +407,10 @@ class SampledSimulator:
             out.append(("non-finite", sorted({labels[i] for i in np.where(~np.isfinite(Z).all(axis=1))[0]}), None))
         Xc = Z[n:]
         vals = {k: Z[s] for k, s in LP.slices().items()}
-        vals.update({k: effective(LX, Xc, k) for k in ("W_hat", "tau_hat") + PROJECTED})
+        boxed = tuple(projection_boxes(M))   # PROJECTED, and kappa_ff, kappa_ffd in the sampled formulation
+        vals.update({k: effective(LX, Xc, k) for k in ("W_hat", "tau_hat") + boxed})
         vals["v"] = Xc[LX.index("v")]   # the applied command (v_acc + v_res is its accumulator)
-        for name in ("y", "y_dot", "tau_pr", "v") + PROJECTED:
+        for name in ("y", "y_dot", "tau_pr", "v") + boxed:
             worst = float(np.max(np.abs(vals[name]))) if np.all(np.isfinite(vals[name])) else math.inf
             if not worst <= bnd[name]:
                 out.append((name, worst, bnd[name]))

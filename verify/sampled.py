@@ -43,14 +43,16 @@ import numpy as np
 
 import piezoctl
 from piezoctl.symbolic.adaptive_laws import MU_BAND_FIELDS
+from piezoctl.symbolic.sampled import FF_FIELDS
 from . import linear
 
 TS_LO, TS_HI = 1e-8, 1e-2
 SCAN_PER_DECADE = 4
 BISECT_RTOL = 1e-3
 #: firmware-state fields that are not loop states: the frozen adaptation, its last
-#: increment, the constant "primed", and the band filters of (42), which feed only mu_hat
-NOT_LOOP = linear.ADAPT + ("theta_p_hat_inc", "primed") + tuple(f for f, _ in MU_BAND_FIELDS)
+#: increment, the constant "primed", the band filters of (42), which feed only mu_hat, and the
+#: reference feedforward's gains (FF), which multiply only the exogenous reference's increments
+NOT_LOOP = linear.ADAPT + ("theta_p_hat_inc", "primed") + tuple(f for f, _ in MU_BAND_FIELDS) + FF_FIELDS
 
 
 def loop_fields(layout):
@@ -109,7 +111,8 @@ class SampledLoop:
         """Operating point (linear.CTLinearization.state) + consistent discrete memory.
 
         The memory holds the inputs of one sample earlier (the ideal plant state and
-        the reference at t - Ts), theta_p_hat_inc = 0 (adaptation frozen), primed = 1.
+        the reference at t - Ts), theta_p_hat_inc = 0 (adaptation frozen), primed = 1; the
+        sampled formulation's feedforward gains at their initial values (they enter no loop path).
         """
         M = self.M
         ref, xct = self._ct_state(t, label, frozen) if label else (None, None)
@@ -122,6 +125,7 @@ class SampledLoop:
         xpp = linear.ideal_plant_state(M, refp)
         c.update(y_prev=xpp[0], y_dot_prev=xpp[1], ref_prev=refp[:3], theta_p_hat_inc=np.zeros(3), primed=1.0,
                  y_est=xct[0], y_dot_est=xct[1], **{f: np.zeros(n) for f, n in MU_BAND_FIELDS})
+        c.update({f: M.cfg["initial"][f] for f in FF_FIELDS})
         z = np.concatenate([xct[:self.np_], LX.pack(c)])
         return z, ref[:3]
 

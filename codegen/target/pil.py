@@ -123,7 +123,9 @@ def _bounds(S: Setup):
     L, p = S.M.layouts["p_ctrl"], S.p_ctrl
     return {"theta_p_hat": (p[L.index("theta_p_min")], p[L.index("theta_p_max")]),
             "mu_hat": (p[L.index("mu_min")], p[L.index("mu_max")]),
-            "K_a_hat": (p[L.index("K_a_hat_min")], p[L.index("K_a_hat_max")])}
+            "K_a_hat": (p[L.index("K_a_hat_min")], p[L.index("K_a_hat_max")]),
+            **{k: (p[L.index(k + "_min")], p[L.index(k + "_max")])  # the sampled formulation's (FF)
+               for k in ("kappa_ff", "kappa_ffd") if k + "_min" in L.slices()}}
 
 
 def _trajectory_samples(S: Setup, n_steps: int):
@@ -169,7 +171,8 @@ def _projection_edges(S: Setup, x, meas, ref, rng):
                     xv = x[j].copy()
                     e = np.float32(edge)
                     xv[s.start + i] = float(np.nextafter(e, np.float32(inward)) if inside else e)
-                    xv[L.index(name + "_res").start + i] = 0.0  # hi + res on the edge, not beyond it
+                    if name + "_res" in L.slices():  # hi + res on the edge, not beyond it
+                        xv[L.index(name + "_res").start + i] = 0.0
                     rows.append((xv, meas[j], ref[j]))
                     kinds.append(f"projection {name}")
     return rows, kinds
@@ -259,7 +262,8 @@ def _random_near(S: Setup, x, meas, ref, rng, count):
         xv[L.index("W_hat_res")] = 0.0
         for name, (lo, hi) in _bounds(S).items():
             xv[L.index(name)] = rng.uniform(lo, hi)
-            xv[L.index(name + "_res")] = 0.0
+            if name + "_res" in L.slices():
+                xv[L.index(name + "_res")] = 0.0
         xv[L.index("y_hat")] = xv[L.index("y_hat")] + rng.normal(0, 1e-3)
         xv[L.index("tau_hat")] = xv[L.index("tau_hat")] + rng.normal(0, 1.0)
         mv = meas[j] + rng.normal(0, 1e-3, 2)

@@ -25,7 +25,8 @@ import numpy as np
 from ..f32_bound import _OP, _eval_tape, within
 
 _COMPARE = ("LE", "LT", "EQ", "NE")
-_PROJECTED = {"theta_p": "theta_p_hat", "mu": "mu_hat", "K_a_hat": "K_a_hat"}
+_PROJECTED = {"theta_p": "theta_p_hat", "mu": "mu_hat", "K_a_hat": "K_a_hat", "kappa_ff": "kappa_ff",
+              "kappa_ffd": "kappa_ffd"}
 
 
 def _symbols(fn: ca.Function, layouts: list) -> list[ca.SX]:

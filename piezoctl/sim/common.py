@@ -165,6 +165,9 @@ def _bounds(C, labels):
     if "mu_hat" in labels:
         out["mu_hat"] = (C("mu_min"), C("mu_max"))
         out["K_a_hat"] = (C("K_a_hat_min"), C("K_a_hat_max"))
+    for k in ("kappa_ff", "kappa_ffd"):  # the sampled formulation's reference feedforward gains (FF)
+        if k in labels:
+            out[k] = (C(k + "_min"), C(k + "_max"))
     return out
 
 

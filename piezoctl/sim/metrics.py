@@ -98,7 +98,7 @@ def metrics(res):
     adapt = {}
     for name in res.labels:
         # the firmware's accumulator residuals / increments (_res, _inc) are not parameters
-        if name.startswith(("theta_p_hat", "W_hat", "mu_hat", "K_a_hat")) and "_res" not in name \
+        if name.startswith(("theta_p_hat", "W_hat", "mu_hat", "K_a_hat", "kappa_ff")) and "_res" not in name \
                 and "_inc" not in name:
             x = res.col(name)
             d = dict(final=_finite(x[-1]), min=_finite(np.min(x)), max=_finite(np.max(x)))
