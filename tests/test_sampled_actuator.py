@@ -38,13 +38,14 @@ def test_actuator_10khz_frozen_loops_are_stable_up_to_twice_its_sample_period():
         assert loop.radius(cfg, t, 8) < 1, t
 
 
-def test_actuator_10khz_tracks_to_its_goal_over_the_last_period():
+@pytest.mark.parametrize("rate", ["10khz", "20khz"])
+def test_actuator_tracks_to_its_goal_over_the_last_period(rate):
     """The sampled loop with its pinned sensor (noise_y 0.05 um, quant_y 40 um/2^16), y' from
     the formulation's estimator, over periods[-1] (every sample): RMS e_p <= 0.5 % and max
     |e_p| <= 2 % of the 15 um amplitude (the reference feedforward (FF) adapted from 0), the
     command within the amplifier, and both feedforward gains inside their boxes."""
     from piezoctl.sim import metrics, simulate
-    cfg = piezoctl.load_config(str(CONFIG))
+    cfg = piezoctl.load_config(str(CONFIG).replace("10khz", rate))
     assert cfg["gains"]["gamma_ff"] > 0 and cfg["initial"]["kappa_ff"] == 0 == cfg["initial"]["kappa_ffd"]
     res = simulate(cfg, loop="sampled", progress=None)
     m = metrics(res)
