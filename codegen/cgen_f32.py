@@ -275,6 +275,25 @@ def postprocess(src: str, name: str, real: str) -> str:
     return text
 
 
+#: the macro a host build defines (codegen/host.py HOST_ABI) to get the host-only entry points
+HOST_ABI = "PIEZO_CTRL_HOST_ABI"
+_PROBES = re.compile(r"/\* ABI probes:[^\n]*\*/\n(?:CASADI_SYMBOL_EXPORT int \w+_casadi_(?:int|real)_size\(void\)[^\n]*\n){2}")
+
+
+def host_abi_only(text: str, name: str) -> str:
+    """``<name>_work`` and the size probes under ``#if defined(PIEZO_CTRL_HOST_ABI)``: only the
+    host loader (codegen/loader.py) calls them, the firmware API reads the work sizes as
+    constants, so a firmware object carries none of them (64 B at -O2 per kernel)."""
+    work = re.compile(rf"CASADI_SYMBOL_EXPORT int {name}_work\(.*?\n\}}\n", flags=re.S)
+    for pat in (_PROBES, work):
+        found = pat.findall(text)
+        if len(found) != 1:
+            raise CodegenError(f"{name}: {len(found)} host-only blocks where one was expected")
+        text = text.replace(found[0], f"#if defined({HOST_ABI}) /* host builds only (codegen/host.py) */\n"
+                            f"{found[0]}#endif\n")
+    return text
+
+
 def _drop_unused_helpers(chunks: list[str]) -> list[str]:
     """Remove CasADi's static helpers (and their prefix #defines) that no other chunk
     calls: the tape emitter writes fmin/fmax inline, which leaves casadi_fmin/fmax

@@ -18,6 +18,9 @@ CC = os.environ.get("CC", "gcc")
 #: contraction: gcc fuses a*b+c into an FMA under gnu modes, which changes the verified values
 STRICT = ("-std=c99", "-pedantic", "-Wall", "-Wextra", "-Wconversion", "-Wfloat-equal", "-Wshadow",
           "-Wcast-qual", "-Wstrict-prototypes", "-Wmissing-prototypes", "-ffp-contract=off", "-Werror")
+#: host builds get the host-only entry points the loader calls (the kernels' size probes and
+#: work sizes: codegen/cgen_f32.py host_abi_only); a firmware build does not define it
+HOST_ABI = ("-DPIEZO_CTRL_HOST_ABI",)
 SFX = {"float": "f32", "double": "f64"}
 SANITIZE = ("-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer", "-g")
 
@@ -65,7 +68,7 @@ def build(srcs, out_name: str, precision: str, shared: bool, opt: str = "-O2",
     """Compile (and link) srcs with the strict flags; returns the cached artefact."""
     incs = [f"-I{Path(srcs[0]).parent}"] + [f"-I{i}" for i in include]
     kind = ("-shared", "-fPIC") if shared else ()
-    base = [CC, *warning_flags(precision), opt, *kind, *incs, *extra]
+    base = [CC, *warning_flags(precision), *HOST_ABI, opt, *kind, *incs, *extra]
     key = _key(srcs, base)
     out = cache_dir() / f"{out_name}-{key}{'.so' if shared else ''}"
     if out.exists():
@@ -84,7 +87,7 @@ def shared_lib(gen_dir: Path, precision: str, opt: str = "-O2") -> Path:
 def compile_object(src: Path, precision: str, opt: str = "-O2") -> Path:
     out = cache_dir() / f"{Path(src).stem}-{_key([src], [opt, precision])}.o"
     if not out.exists():
-        run([CC, *warning_flags(precision), opt, f"-I{Path(src).parent}", "-c", src, "-o", out],
+        run([CC, *warning_flags(precision), *HOST_ABI, opt, f"-I{Path(src).parent}", "-c", src, "-o", out],
             f"compile {Path(src).name}")
     return out
 

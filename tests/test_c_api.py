@@ -186,8 +186,39 @@ def test_public_header_is_the_api_only():
     assert protos == want
     internal = (GEN / "c" / "piezo_ctrl_internal.h").read_text(encoding="utf-8")
     for s in ("f32", "f64"):  # the kernels and probes are declared, in the internal header
-        for f in ("", "_work", "_casadi_real_size", "_casadi_int_size"):
+        for f in ("",) + HOST_ONLY:
             assert f"piezo_ctrl_kernel_{s}{f}(" in internal
+    # the host-only ones under the host-build macro, the kernel outside it
+    guarded = re.findall(r"#if defined\(PIEZO_CTRL_HOST_ABI\)\n(.*?)#endif", internal, flags=re.S)
+    assert sorted(re.findall(r"(piezo_ctrl_kernel_f\d\d\w*)\(", "".join(guarded))) == sorted(
+        f"piezo_ctrl_kernel_{s}{f}" for s in ("f32", "f64") for f in HOST_ONLY)
+
+
+HOST_ONLY = ("_work", "_casadi_real_size", "_casadi_int_size")
+
+
+@pytest.mark.parametrize("prec", PRECS)
+def test_host_only_entry_points_are_in_host_builds_only(prec, tmp_path):
+    """The kernels' work sizes and ABI probes exist where codegen/host.py builds (it defines
+    PIEZO_CTRL_HOST_ABI; the loader calls the probes through them), and a firmware build of
+    the same file, strict flags and no macro, defines none of them."""
+    need(host.CC)
+    need("nm")
+    sfx = host.SFX[prec]
+    for kind in ("ctrl", "plant"):
+        src = GEN / "c" / f"piezo_{kind}_{sfx}.c"
+        names = {f"piezo_{kind}_kernel_{sfx}{f}" for f in HOST_ONLY}
+        syms = {}
+        for flags in ((), host.HOST_ABI):
+            obj = tmp_path / f"{kind}{len(flags)}.o"
+            host.run([host.CC, *host.warning_flags(prec), *flags, "-O2", f"-I{src.parent}", "-c", src, "-o", obj],
+                     "compile")
+            out = subprocess.run(["nm", "--defined-only", obj], capture_output=True, text=True, check=True).stdout
+            syms[flags] = {ln.split()[-1] for ln in out.splitlines() if ln.strip()}
+        assert names <= syms[host.HOST_ABI] and f"piezo_{kind}_kernel_{sfx}" in syms[host.HOST_ABI]
+        assert not names & syms[()] and f"piezo_{kind}_kernel_{sfx}" in syms[()]
+    lib = loader.open_host(GEN, prec)[0]  # the loader's probe check passes on the host build
+    assert lib is not None
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])

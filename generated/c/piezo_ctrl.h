@@ -102,16 +102,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:175; piezo_ctrl_f64.c:133
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:177; piezo_ctrl_f64.c:135
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:489; piezo_ctrl_f64.c:447
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:478; piezo_ctrl_f64.c:436
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:508; piezo_ctrl_f64.c:466
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:848-882; piezo_ctrl_f64.c:806-840
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:918; piezo_ctrl_f64.c:876
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:955; piezo_ctrl_f64.c:913
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:542-618; piezo_ctrl_f64.c:500-576
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:491; piezo_ctrl_f64.c:449
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:480; piezo_ctrl_f64.c:438
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:510; piezo_ctrl_f64.c:468
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:850-884; piezo_ctrl_f64.c:808-842
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:920; piezo_ctrl_f64.c:878
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:957; piezo_ctrl_f64.c:915
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:544-620; piezo_ctrl_f64.c:502-578
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H

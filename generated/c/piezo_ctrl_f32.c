@@ -105,9 +105,11 @@ static casadi_real casadi_fabs(casadi_real x) {
 
 static casadi_real casadi_sq(casadi_real x) { return x*x;}
 
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 /* ABI probes: the host loader refuses a library whose real/int size differ */
 CASADI_SYMBOL_EXPORT int piezo_ctrl_kernel_f32_casadi_int_size(void) { return(int) sizeof(casadi_int); }
 CASADI_SYMBOL_EXPORT int piezo_ctrl_kernel_f32_casadi_real_size(void) { return(int) sizeof(casadi_real); }
+#endif
 
 /* piezo_ctrl_kernel_f32:(x[76],meas[2],ref[3],p_ctrl[78])->(x_next[76],v,tau_pd,saturated) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -961,6 +963,7 @@ CASADI_SYMBOL_EXPORT int piezo_ctrl_kernel_f32(const casadi_real** arg, casadi_r
   return casadi_f0(arg, res, iw, w, mem);
 }
 
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 CASADI_SYMBOL_EXPORT int piezo_ctrl_kernel_f32_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if(sz_arg) *sz_arg = 4;
   if(sz_res) *sz_res = 4;
@@ -968,6 +971,7 @@ CASADI_SYMBOL_EXPORT int piezo_ctrl_kernel_f32_work(casadi_int *sz_arg, casadi_i
   if(sz_w) *sz_w = 0;
   return 0;
 }
+#endif
 
 /* ================================================================ part 2: API */
 

@@ -85,10 +85,15 @@ extern "C" {
  * outputs must not alias inputs). Returns 0, or 1 if a computed output is NaN or +-Inf
  * (all outputs are written either way; outputs copied from inputs are not tested). */
 int piezo_ctrl_kernel_f32(const float **arg, float **res, int *iw, float *w, int mem);
+/* Host builds only (PIEZO_CTRL_HOST_ABI, defined by codegen/host.py): the kernel's work
+ * sizes as CasADi reports them and the ABI probes (the host loader refuses a library whose
+ * real/int sizes differ). A firmware build has no such symbol: the API above reads the work
+ * sizes as the constants PIEZO_CTRL_SZ_*. */
+#if defined(PIEZO_CTRL_HOST_ABI)
 int piezo_ctrl_kernel_f32_work(int *sz_arg, int *sz_res, int *sz_iw, int *sz_w);
-/* ABI probes: the host loader refuses a library whose real/int sizes differ. */
 int piezo_ctrl_kernel_f32_casadi_real_size(void);
 int piezo_ctrl_kernel_f32_casadi_int_size(void);
+#endif
 #endif
 
 #if PIEZO_CTRL_HAVE_F64
@@ -102,10 +107,15 @@ int piezo_ctrl_kernel_f32_casadi_int_size(void);
  * outputs must not alias inputs). Returns 0, or 1 if a computed output is NaN or +-Inf
  * (all outputs are written either way; outputs copied from inputs are not tested). */
 int piezo_ctrl_kernel_f64(const double **arg, double **res, int *iw, double *w, int mem);
+/* Host builds only (PIEZO_CTRL_HOST_ABI, defined by codegen/host.py): the kernel's work
+ * sizes as CasADi reports them and the ABI probes (the host loader refuses a library whose
+ * real/int sizes differ). A firmware build has no such symbol: the API above reads the work
+ * sizes as the constants PIEZO_CTRL_SZ_*. */
+#if defined(PIEZO_CTRL_HOST_ABI)
 int piezo_ctrl_kernel_f64_work(int *sz_arg, int *sz_res, int *sz_iw, int *sz_w);
-/* ABI probes: the host loader refuses a library whose real/int sizes differ. */
 int piezo_ctrl_kernel_f64_casadi_real_size(void);
 int piezo_ctrl_kernel_f64_casadi_int_size(void);
+#endif
 #endif
 
 #ifdef __cplusplus

@@ -52,9 +52,11 @@ static casadi_real casadi_fmax(casadi_real x, casadi_real y) {
   return fmaxf(x, y);
 }
 
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 /* ABI probes: the host loader refuses a library whose real/int size differ */
 CASADI_SYMBOL_EXPORT int piezo_plant_kernel_f32_casadi_int_size(void) { return(int) sizeof(casadi_int); }
 CASADI_SYMBOL_EXPORT int piezo_plant_kernel_f32_casadi_real_size(void) { return(int) sizeof(casadi_real); }
+#endif
 
 /* piezo_plant_kernel_f32:(x[3],v0,v1,Ts,p_plant[10])->(x_next[3]) */
 static int casadi_f0(const casadi_real** arg, casadi_real** res, casadi_int* iw, casadi_real* w, int mem) {
@@ -831,6 +833,7 @@ CASADI_SYMBOL_EXPORT int piezo_plant_kernel_f32(const casadi_real** arg, casadi_
   return casadi_f0(arg, res, iw, w, mem);
 }
 
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 CASADI_SYMBOL_EXPORT int piezo_plant_kernel_f32_work(casadi_int *sz_arg, casadi_int* sz_res, casadi_int *sz_iw, casadi_int *sz_w) {
   if(sz_arg) *sz_arg = 5;
   if(sz_res) *sz_res = 1;
@@ -838,6 +841,7 @@ CASADI_SYMBOL_EXPORT int piezo_plant_kernel_f32_work(casadi_int *sz_arg, casadi_
   if(sz_w) *sz_w = 0;
   return 0;
 }
+#endif
 
 typedef char piezo_plant_chk_arg_f32[(5 == 5 && 1 == 1) ? 1 : -1];
 

@@ -15,13 +15,17 @@ extern "C" {
 #endif
 
 int piezo_plant_kernel_f32(const float **arg, float **res, int *iw, float *w, int mem);
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 int piezo_plant_kernel_f32_work(int *sz_arg, int *sz_res, int *sz_iw, int *sz_w);
 int piezo_plant_kernel_f32_casadi_real_size(void);
 int piezo_plant_kernel_f32_casadi_int_size(void);
+#endif
 int piezo_plant_kernel_f64(const double **arg, double **res, int *iw, double *w, int mem);
+#if defined(PIEZO_CTRL_HOST_ABI) /* host builds only (codegen/host.py) */
 int piezo_plant_kernel_f64_work(int *sz_arg, int *sz_res, int *sz_iw, int *sz_w);
 int piezo_plant_kernel_f64_casadi_real_size(void);
 int piezo_plant_kernel_f64_casadi_int_size(void);
+#endif
 
 #ifdef __cplusplus
 } /* extern "C" */
