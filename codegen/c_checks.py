@@ -208,8 +208,12 @@ def init_check_function(M, cfg, init_fields, real: str, sfx: str, lit: str) -> s
         return len(pool) - len(vals)
 
     refs = [e[2][1] if e[2][0] == "m" else npar + const_ref(e[7] if e[3] else e[7][:1]) for e in ents]
-    if npar + len(pool) > 256 or max(e[0] + e[1] for e in ents) > 256 or max(e[1] for e in ents) > 255:
-        raise ValueError("init check tables: a member or constant index does not fit an unsigned char")
+    # the index tables' type: unsigned char where every index fits one (the default), else the
+    # next width; the flags (< 256) fit either
+    top = max(npar + len(pool), max(e[0] + e[1] for e in ents), max(e[1] for e in ents) + 1)
+    idx_type = "unsigned char" if top <= 256 else "unsigned short"
+    if top > 65536:
+        raise ValueError("init check tables: a member or constant index does not fit an unsigned short")
     flags = [int(e[5]) | int(e[4] == "hi") << 1 | int(e[3]) << 2 | _error_code(GROUPS[e[6]]) << 4
              for e in ents]
     ptype = f"piezo_ctrl_params_{sfx}"
@@ -224,7 +228,7 @@ def init_check_function(M, cfg, init_fields, real: str, sfx: str, lit: str) -> s
          " * every rule holds. */",
          f"static int piezo_ctrl_check_params_{sfx}(const {ptype} *P)",
          "{",
-         f"    static const unsigned char ck[4][{len(ents)}] = {{",
+         f"    static const {idx_type} ck[4][{len(ents)}] = {{",
          "        {" + ", ".join(str(e[0]) for e in ents) + "},",
          "        {" + ", ".join(str(e[1]) for e in ents) + "},",
          "        {" + ", ".join(map(str, refs)) + "},",

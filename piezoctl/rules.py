@@ -42,9 +42,10 @@ Bound = Union[float, str, None]
 #: Largest seed: numpy's generators take any non-negative integer; TOML integers are int64.
 SEED_MAX = 2 ** 63 - 1
 #: Largest network: piezo_ctrl_init's check tables index the parameter struct (as reals:
-#: 28 + 5 n_sigmoid parameters, then n_theta + 8 initial values) and a pool of constants
-#: with unsigned char; 24 sigmoids with 20 jump units per point is the largest that fits
-#: (tests/test_cli.py generates it). N_THETA_MAX = 24 + 3*20.
+#: 28 + 5 n_sigmoid parameters, then n_theta + 8 initial values) and a pool of constants;
+#: 24 sigmoids with 20 jump units per point is the largest whose tables index with unsigned
+#: char in the paper formulation (the sampled one's larger set switches them to unsigned
+#: short; tests/test_cli.py generates it in both). N_THETA_MAX = 24 + 3*20.
 N_SIGMOID_MAX, N_JUMP_MAX = 24, 20
 N_THETA_MAX = N_SIGMOID_MAX + 3 * N_JUMP_MAX
 

@@ -3,12 +3,14 @@ subprocess (`python -m piezoctl`) only where a process is the point (the entry
 point, a real Ctrl-C)."""
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 import piezoctl
@@ -476,16 +478,30 @@ def test_out_dot_never_replaces_a_users_directory(tmp_path, monkeypatch, capsys,
     assert (tmp_path / "thesis.tex").read_text() == "years of work"
 
 
-def test_the_largest_network_in_range_generates(tmp_path, capsys):
-    """The network-size ranges are what the firmware's init tables hold: the corner
-    n_sigmoid = N_SIGMOID_MAX, n_jump = N_JUMP_MAX generates (exit 0, not a traceback)."""
+@pytest.mark.parametrize("config", [None, "paper-20khz.toml"])
+def test_the_largest_network_in_range_generates(tmp_path, capsys, config):
+    """The network-size ranges are what the firmware's init tables hold, in both formulations
+    (the sampled one has more parameters, and its tables index them with unsigned short): the
+    corner n_sigmoid = N_SIGMOID_MAX, n_jump = N_JUMP_MAX generates (exit 0, not a traceback),
+    and its init accepts the config's parameters and rejects the last member out of range."""
     from piezoctl import rules
-    cfg = load_config()
+    from piezoctl.codegen import loader
+    cfg = load_config(None if config is None else Path(__file__).resolve().parents[1] / "configs" / config)
     cfg["network"].update(n_sigmoid=rules.N_SIGMOID_MAX, n_jump=rules.N_JUMP_MAX)
     (tmp_path / "big.toml").write_text(dump_toml(cfg))
     rc, _, err = main(["generate", "--config", tmp_path / "big.toml", "--out", tmp_path / "gen"], capsys)
     assert rc == 0, err
     assert all((tmp_path / "gen" / "c" / f"piezo_ctrl_{s}.c").exists() for s in ("f32", "f64"))
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not on PATH (Debian package: gcc): the init tables are not run")
+    M = piezoctl.build_model(cfg)
+    lib, new = loader.open_host(tmp_path / "gen", "float")
+    p, x0 = np.array(M.p_ctrl, dtype=float), M.x0("x_ctrl")
+    assert new().init(lib.params(p, x0)) == lib.status["PIEZO_CTRL_OK"]
+    bad = p.copy()
+    L = M.layouts["p_ctrl"]
+    bad[L.index("v_min").start] = p[L.index("v_max").start]   # an empty amplifier range
+    assert new().init(lib.params(bad, x0)) == lib.status["PIEZO_CTRL_ERR_PARAM_LIMITS"]
 
 
 def test_simulation_that_fails_inside_casadi_exits_1_with_one_line(tmp_path, monkeypatch, capsys):
