@@ -40,7 +40,10 @@ from . import cgen_f32, tape_loops
 # * repeated statements (codegen/tape_loops.py: the W_hat update (41) with its
 #   accumulation, per element) as C loops of constant trip count, each element the
 #   same operations on the same operands (tests/test_tape_loops.py: bit for bit
-#   against the flat statements); the static cycle bound takes the recorded trips.
+#   against the flat statements); the static cycle bound takes the recorded trips;
+# * a running sum over equally shaped terms (tape_loops.reductions: the sigmoid units of
+#   (26)-(27) and F_2_hat's sum over them) as a loop carrying the sum in one local, in the
+#   tape's order (-0 + x = x starts it), bit for bit the flat statements' values too.
 # Locals are reused once dead; the compiler allocates registers.
 
 _BOOL_OPS = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_NOT: "!", ca.OP_AND: "&&", ca.OP_OR: "||",
@@ -285,8 +288,8 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None,
 
     With ``loops`` the repeated statements of the tape's largest family (codegen/tape_loops.py
     plan: the W_hat update (41) with its accumulation, per element) are emitted as C loops
-    of constant trip count, each element the same statements on the same operands; the rest
-    of the tape as above.
+    of constant trip count, each element the same statements on the same operands, and so are
+    the running sums of :func:`_sum_loops`; the rest of the tape as above.
     """
     inp = inp or (lambda i, j: f"arg[{i}][{j}]")
     out = out or (lambda i, j: f"res[{i}][{j}]")
@@ -324,6 +327,7 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None,
         kept = [k for _, _, k in outs if base(k) not in looped]
         live = _live_from(nodes, kept + sorted(reads), looped) | set(loop_at)
         deps = {k: d for k, d in deps.items() if k in live}
+    sum_at = _sum_loops(nodes, deps, live, virtual, is_bool, stores, arr_stores, loop_at) if loops else {}
     order = _schedule(live, deps)
     pos = {k: n for n, k in enumerate(order)}
     last = {}
@@ -360,6 +364,14 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None,
         if base(k) in virtual:
             lines.append(f"  {out(i, j)}={real(k)};")
     for k in order:
+        if k in sum_at:  # the sum's local first: the loop reads its invariants to the end
+            allocate(k)
+            lines += tape_loops.reduction_c(sum_at[k], name(k), real,
+                                            lambda op, a, re, tr: _expr(op, a, re, tr, calls))
+            for x in deps[k]:
+                if last.get(x) == pos[k]:
+                    free[is_bool[x]].append(names[x])
+            continue
         if k in loop_at:
             lines += tape_loops.loop_c(loop_at[k], arr_names[k], real, truth,
                                        lambda op, a, re, tr: _expr(op, a, re, tr, calls), finite_check)
@@ -381,12 +393,39 @@ def _body(nodes, outs, calls: dict, finite_check: bool, inp=None, out=None,
         if k not in last:  # only stored: dead now
             free[is_bool[k]].append(names[k])
     head = _decl("casadi_real", "r", size[False]) + _decl("int", "b", size[True])
-    if lps:
+    if lps or sum_at:
         head.append(f"  int {tape_loops.LOOP_VAR};")
         head += [f"  casadi_real {n}[{len(loop_at[k].elements)}];" for k in loop_at for n in arr_names[k]]
     if finite_check:
         head.append("  casadi_real z=0.;")
     return "\n".join(head + lines)
+
+
+def _sum_loops(nodes, deps, live, virtual, is_bool, stores, arr_stores, loop_at) -> dict:
+    """{the node a running sum's loop leaves its value in: the loop} (codegen/tape_loops.py
+    reductions: the sigmoid units of (26)-(27) and F_2_hat's sum over them), with ``live``,
+    ``deps`` and ``arr_stores`` updated in place: the terms' nodes become the loop, which
+    writes the local arrays the W_hat loops read, and those loops read it instead."""
+    out = {}
+    for red in tape_loops.reductions(nodes, deps, virtual, is_bool, set(stores), arr_stores, set(loop_at)):
+        body = red.nodes() - {red.last}
+        readers = {c for c, ds in deps.items() if c not in body and c != red.last and set(ds) & body}
+        if any(c < red.last or c not in loop_at for c in readers):
+            continue  # a reader the schedule would place before the sum (tape order) or a flat one
+        for c in readers:
+            deps[c] = sorted((set(deps[c]) - body) | {red.last})
+        reads = set()
+        for k in red.reads():
+            while k in virtual and nodes[k][0] == ca.OP_NOT:  # a negation inlined: its operand
+                k = nodes[k][1][0]
+            reads.add(k)
+        deps[red.last] = sorted(reads - virtual)
+        for k in body:
+            live.discard(k)
+            deps.pop(k, None)
+            arr_stores.pop(k, None)
+        out[red.last] = red
+    return out
 
 
 def _expr(op, a, real, truth, calls: dict) -> str:

@@ -19,8 +19,10 @@ state, is recomputed in the body: the same operation on the same values), so eve
 is the one the flat tape computes, bit for bit, and the error analysis of the tape
 (codegen/f32_bound.py, tests/test_sil.py) is unchanged. The trip count is a constant
 with no other exit, which is what lets the static cycle bound (codegen/target/report.py
-static_bounds) take ``trips`` as the loop's bound. Hand-written: CasADi's own loops
-(``map``) call a function per element through work arrays.
+static_bounds) take ``trips`` as the loop's bound. :func:`reductions` does the same for a
+running sum over equally shaped terms (the sigmoid units of (26)-(27) summed into F_2_hat),
+see "running sums" below. Hand-written: CasADi's own loops (``map``) call a function per
+element through work arrays.
 """
 from __future__ import annotations
 
@@ -144,6 +146,14 @@ def families(nodes, outs, live, virtual, is_bool, not_of_bool, min_size: int = 2
     return sorted(fams, key=lambda f: -f.size * len(f.shape))
 
 
+def _value_ref(nodes, a, varying):
+    """An input ("in", i), its index j appended to ``varying`` as ("in", j), or a constant."""
+    if nodes[a][0] == ca.OP_INPUT:
+        varying.append(("in", nodes[a][2][1]))
+        return ("in", nodes[a][2][0])
+    return ("c", float(nodes[a][2]))
+
+
 def _signature(nodes, ks, outs_of, virtual, not_of_bool, is_bool):
     """(shape, body, varying, bool flags) of one element; None if it cannot be looped."""
     body = list(ks)
@@ -155,11 +165,8 @@ def _signature(nodes, ks, outs_of, virtual, not_of_bool, is_bool):
         if a in pos:
             return ("b", pos[a])
         op = nodes[a][0]
-        if op == ca.OP_INPUT:
-            varying.append(("in", nodes[a][2][1]))
-            return ("in", nodes[a][2][0])
-        if op == ca.OP_CONST:
-            return ("c", float(nodes[a][2]))
+        if op in (ca.OP_INPUT, ca.OP_CONST):
+            return _value_ref(nodes, a, varying)
         if a in not_of_bool:
             return ("not", ref(nodes[a][1][0]))
         if op in _CHEAP and all(nodes[b][0] in (ca.OP_INPUT, ca.OP_CONST) for b in nodes[a][1]):
@@ -200,10 +207,8 @@ def resolve(fam: Family, elements: list, unroll: int) -> Loop | None:
         vals = [fam.slots[e][s][1] for e in elements]
         grid = [vals[t * unroll:(t + 1) * unroll] for t in range(T)]
         if kind in ("in", "out"):
-            stride = grid[1][0] - grid[0][0] if T > 1 else 0
-            if any(grid[t][u] != grid[0][u] + stride * t for t in range(T) for u in range(unroll)):
-                return None
-            if kind == "out" and len(set(vals)) != len(vals):
+            stride = _stride(grid)
+            if stride is None or kind == "out" and len(set(vals)) != len(vals):
                 return None
             lp.refs.append((kind, grid[0], stride))
         elif len(set(vals)) == 1:
@@ -216,6 +221,16 @@ def resolve(fam: Family, elements: list, unroll: int) -> Loop | None:
             lp.refs.append(("arr", len(lp.arrays)))
             lp.arrays.append(vals)
     return lp
+
+
+def _stride(grid) -> int | None:
+    """The stride by which every column of ``grid`` (rows: iterations) advances per row, or
+    None if one does not advance by one stride."""
+    T, U = len(grid), len(grid[0])
+    stride = grid[1][0] - grid[0][0] if T > 1 else 0
+    if any(grid[t][u] != grid[0][u] + stride * t for t in range(T) for u in range(U)):
+        return None
+    return stride
 
 
 def runs(fam: Family) -> list[list[int]]:
@@ -239,14 +254,27 @@ def index(j0: int, stride: int) -> str:
     return f"{j0}+{scaled}" if j0 else scaled
 
 
+def _loop_head(trips: int) -> list[str]:
+    """The note the static bound reads (:func:`recorded_trips`) and the loop's header."""
+    return [f"  /* {BOUND_NOTE.format(trips)} */", f"  for ({LOOP_VAR}=0; {LOOP_VAR}<{trips}; {LOOP_VAR}++) {{"]
+
+
+def _operand(r, u, outer_real) -> str:
+    """C of a loop statement's input (in copy ``u`` of the body), constant or invariant."""
+    from .tape import _const_lit
+    if r[0] == "in":
+        return f"arg[{r[1]}][{index(r[2][u], r[3])}]"
+    if r[0] == "c":
+        return _const_lit(r[1])
+    return outer_real(r[1])
+
+
 def loop_c(lp: Loop, arrays: list[str], outer_real, outer_truth, expr, finite_check: bool) -> list[str]:
     """C lines of the loop ``lp``. ``arrays``: the C names of lp.arrays; ``outer_real`` /
     ``outer_truth``: the straight-line code's C for a loop-invariant node; ``expr(op,
     operands, real, truth)``: a statement's expression."""
-    from .tape import _const_lit
     fam, U = lp.fam, lp.unroll
-    lines = [f"  /* {BOUND_NOTE.format(lp.trips)} */",
-             f"  for ({LOOP_VAR}=0; {LOOP_VAR}<{lp.trips}; {LOOP_VAR}++) {{"]
+    lines = _loop_head(lp.trips)
     for u in range(U):
         names = [f"{'c' if b else 'q'}{p}" for p, b in enumerate(fam.bools)]
         slot = iter(lp.refs)
@@ -255,12 +283,8 @@ def loop_c(lp: Loop, arrays: list[str], outer_real, outer_truth, expr, finite_ch
             kind = r[0]
             if kind == "b":
                 return f"({truth(r)}?1.:0.)" if fam.bools[r[1]] else names[r[1]]
-            if kind == "in":
-                return f"arg[{r[1]}][{index(r[2][u], r[3])}]"
-            if kind == "c":
-                return _const_lit(r[1])
-            if kind == "inv":
-                return outer_real(r[1])
+            if kind in ("in", "c", "inv"):
+                return _operand(r, u, outer_real)
             if kind == "arr":
                 return f"{arrays[r[1]]}[{index(u, U)}]"
             if kind == "dup":
@@ -352,3 +376,279 @@ def recorded_trips(c_text: str) -> list[int]:
     if len(out) != c_text.count(BOUND_NOTE.split("{")[0]):
         raise ValueError("a loop note without its loop")
     return out
+
+
+# ------------------------------------------------------------ running sums over elements
+#
+# An elementwise law read through a sum (the sigmoid units of (26)-(27): Theta_j = sigma(V_2j^T
+# [h; 1]) and F_2_hat's running sum s_j = s_{j-1} + W_j Theta_j) has no stored output per
+# element, so :func:`families` does not see it. :func:`reductions` finds such a sum on the tape
+# as a chain of adds, each adding a term that only it reads (its *cone*: the nodes only that
+# term needs; a node the W_hat loops read from a local array is also written to it from the
+# loop), and prints each run of equally shaped terms as a loop carrying the sum in a local, in
+# the tape's order. A chain that starts at a term of the same shape (s_0 = term_0) begins the
+# loop's sum at -0, and -0 + x = x exactly for every x (IEEE 754: -0 + +0 = +0, -0 + -0 = -0),
+# so every partial sum is the flat tape's, bit for bit.
+
+#: a run of fewer terms stays flat (the loop's increment, compare and branch against a body)
+_MIN_TERMS = 4
+
+
+@dataclass
+class Reduction:
+    """``steps``: one element's statements as (op, refs), the last the sum's add; refs ("b", p)
+    the p-th statement's value, ("in", i, j0 per unroll copy, stride), ("c", value), ("inv",
+    node), ("acc",) the running sum, ("exp", array, e0 per copy, stride) after a statement: its
+    value written to that local array. ``bodies``: each element's tape nodes in chain order;
+    ``start``: the node the sum starts from, None for -0; ``last``: the chain node the loop
+    leaves the sum in."""
+    steps: list
+    exports: dict   # step p -> [(array, e0s, stride)]
+    bodies: list
+    start: int | None
+    last: int
+    unroll: int
+
+    @property
+    def trips(self) -> int:
+        return len(self.bodies) // self.unroll
+
+    def nodes(self) -> set:
+        return {k for b in self.bodies for k in b}
+
+    def reads(self) -> set:
+        inv = {r[1] for _, refs in self.steps for r in refs if r[0] == "inv"}
+        return inv | ({self.start} if self.start is not None else set())
+
+
+def _consumers(deps) -> dict:
+    cons = {}
+    for k, ds in deps.items():
+        for d in ds:
+            cons.setdefault(d, []).append(k)
+    return cons
+
+
+def _cone(term, allowed, deps, cons, keep, arr_stores, loop_keys) -> list | None:
+    """The nodes only ``term`` needs (``term`` included), or None if one of them is kept out
+    (a stored output, a comparison, a loop). A node others read is in the cone only if those
+    are loops reading it from a local array (it is then written to the array in the body)."""
+    if term in keep or term not in deps:
+        return None
+    body = {term}
+    cand = set(deps[term])
+    while cand:
+        a = max(cand)  # SSA: every consumer of a is decided before a
+        cand.discard(a)
+        outside = [c for c in cons.get(a, []) if c not in body and c not in allowed]
+        if a in keep or (outside and not (a in arr_stores and all(c in loop_keys for c in outside))):
+            continue
+        body.add(a)
+        cand |= set(deps[a]) - body
+    return sorted(body)
+
+
+def _chains(nodes, deps, cons, loop_keys) -> list:
+    """Chains of adds s_m = s_{m-1} + t_m (s_{m-1} read by s_m only), as (start, links) with
+    links [(s_m, q, t_m)] in order, q the position of s_{m-1} in s_m's operands."""
+    def link(c, q=None):
+        args = nodes[c][1]
+        ok = [p for p in (0, 1) if args[p] != args[1 - p] and cons.get(args[p]) == [c]]
+        if q is None:
+            adds = [p for p in ok if nodes[args[p]][0] == ca.OP_ADD and args[p] not in loop_keys]
+            ok = adds or ok
+        elif q not in ok:
+            return None
+        return ok[0] if ok else None
+
+    seen, out = set(), []
+    adds = [k for k in deps if nodes[k][0] == ca.OP_ADD and k not in loop_keys]
+    for top in sorted(adds, reverse=True):
+        if top in seen:
+            continue
+        links, cur, q = [], top, None
+        while cur in deps and nodes[cur][0] == ca.OP_ADD and cur not in loop_keys and cur not in seen:
+            q = link(cur, q)
+            if q is None:
+                break
+            seen.add(cur)
+            links.append((cur, q, nodes[cur][1][1 - q]))
+            cur = nodes[cur][1][q]
+        if len(links) >= _MIN_TERMS - 1:
+            out.append((cur, links[::-1]))
+    return out
+
+
+#: the operations a term's statement may be (arithmetic: no comparison, select or logic)
+_ARITH = {ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_DIV, ca.OP_NEG, ca.OP_TWICE, ca.OP_SQ, ca.OP_FABS,
+          ca.OP_TANH, ca.OP_EXP, ca.OP_EXPM1, ca.OP_SQRT, ca.OP_FMIN, ca.OP_FMAX}
+
+
+def _term_shape(nodes, body, add_q, virtual, arr_stores):
+    """(shape, varying slots) of one term's statements plus the add, or None."""
+    if any(nodes[k][0] not in _ARITH for k in body):
+        return None
+    pos = {k: p for p, k in enumerate(body)}
+    slots, steps = [], []
+
+    def ref(a):
+        if a in pos:
+            return ("b", pos[a])
+        if nodes[a][0] in (ca.OP_INPUT, ca.OP_CONST):
+            return _value_ref(nodes, a, slots)
+        if a in virtual:
+            raise ValueError
+        slots.append(("leaf", a))
+        return ("leaf",)
+
+    try:
+        for k in body:
+            steps.append((nodes[k][0], tuple(ref(a) for a in nodes[k][1])))
+    except ValueError:
+        return None
+    exports = []
+    for p, k in enumerate(body):
+        for name, e in arr_stores.get(k, []):
+            exports.append((p, name))
+            slots.append(("exp", e))
+    add = [("acc",), ("b", len(body) - 1)]
+    steps.append((ca.OP_ADD, tuple(add if add_q == 0 else add[::-1])))
+    return (tuple(steps), tuple(exports)), slots
+
+
+def _resolve_sum(shape, elems, unroll):
+    """The shape's refs with the slots of ``elems`` (row by row) resolved, or None."""
+    T = len(elems) // unroll
+    resolved = []
+    for s in range(len(elems[0])):
+        kind = elems[0][s][0]
+        vals = [e[s][1] for e in elems]
+        if kind == "leaf":
+            if len(set(vals)) != 1:
+                return None
+            resolved.append(("inv", vals[0]))
+            continue
+        grid = [vals[t * unroll:(t + 1) * unroll] for t in range(T)]
+        stride = _stride(grid)
+        if stride is None:
+            return None
+        resolved.append((kind, grid[0], stride))
+    slot = iter(resolved)
+    steps = []
+    for op, refs in shape[0]:
+        out = []
+        for r in refs:
+            if r[0] == "in":
+                _, j0, st = next(slot)
+                out.append(("in", r[1], j0, st))
+            elif r[0] == "leaf":
+                out.append(next(slot))
+            else:
+                out.append(r)
+        steps.append((op, tuple(out)))
+    exports = {}
+    for p, name in shape[1]:
+        _, e0, st = next(slot)
+        exports.setdefault(p, []).append((name, e0, st))
+    return steps, exports
+
+
+def _deepest_first(steps, exports):
+    """The same statements in the order a post-order walk from the sum's add emits them,
+    the operand with the longer chain of statements first: a short operand (W_j + W_j_res)
+    is computed right before its use instead of living across the tanh call (a spill: 10
+    cycles per term at -Os). Dataflow order, so the same values."""
+    depth = []
+    for op, refs in steps:
+        depth.append(1 + max([depth[r[1]] for r in refs if r[0] == "b"], default=0))
+    order, seen = [], set()
+
+    def visit(p):
+        if p in seen:
+            return
+        seen.add(p)
+        for r in sorted((r for r in steps[p][1] if r[0] == "b"), key=lambda r: -depth[r[1]]):
+            visit(r[1])
+        order.append(p)
+
+    visit(len(steps) - 1)
+    if len(order) != len(steps):
+        return steps, exports  # a statement the add does not read: keep the tape's order
+    new = {p: n for n, p in enumerate(order)}
+    moved = [(steps[p][0], tuple(("b", new[r[1]]) if r[0] == "b" else r for r in steps[p][1])) for p in order]
+    return moved, {new[p]: v for p, v in exports.items()}
+
+
+def reductions(nodes, deps, virtual, is_bool, keep, arr_stores, loop_keys) -> list[Reduction]:
+    """The running sums the kernel is emitted with as loops (see above): on the dataflow
+    ``deps`` (after the loops of :func:`plan`, whose pseudo-nodes are ``loop_keys``), each
+    chain's longest run of at least _MIN_TERMS terms of one shape whose indices advance by
+    one stride per iteration, as two iterations of half of it (an odd last term stays flat).
+    Measured on the default (piezoctl report --target cortex-m4f, -Os -mslow-flash-data, code
+    in SRAM): one term per iteration costs 10 cycles per term more than the flat statements
+    (the loop's compare and taken branch, an index spilled around the tanh call), two of five
+    terms 47 cycles in all. ``keep``: nodes that are not a term's (stored outputs, comparisons)."""
+    cons = _consumers(deps)
+    keep = set(keep) | {k for k in deps if is_bool[k]} | set(loop_keys)
+    out, used = [], set()
+    for start, links in _chains(nodes, deps, cons, loop_keys):
+        q0 = links[0][1]
+        elems = []  # (body, shape, slots, start-of-sum) per term, the chain's start first
+        b0 = _cone(start, {links[0][0]}, deps, cons, keep, arr_stores, loop_keys) if start in deps else None
+        s0 = _term_shape(nodes, b0, q0, virtual, arr_stores) if b0 else None
+        elems.append((b0, s0[0] if s0 else None, s0[1] if s0 else None, None))
+        prev = start
+        for s, q, t in links:
+            b = _cone(t, {s}, deps, cons, keep, arr_stores, loop_keys)
+            sh = _term_shape(nodes, b, q, virtual, arr_stores) if b else None
+            elems.append((b + [s] if b else None, sh[0] if sh else None, sh[1] if sh else None, prev))
+            prev = s
+        best = None
+        i = 0
+        while i < len(elems):
+            j = i
+            while j < len(elems) and elems[j][1] is not None and elems[j][1] == elems[i][1]:
+                j += 1
+            n = (j - i) // 2 * 2
+            if n >= _MIN_TERMS and (best is None or n > best[1] - best[0]):
+                best = (i, i + n)
+            i = max(j, i + 1)
+        if best is None:
+            continue
+        i, j = best
+        unroll = (j - i) // 2
+        r = _resolve_sum(elems[i][1], [e[2] for e in elems[i:j]], unroll)
+        bodies = [e[0] for e in elems[i:j]]
+        if r is None or used & {k for b in bodies for k in b}:
+            continue
+        last = bodies[-1][-1] if i or j > 1 else None
+        red = Reduction(*_deepest_first(*r), bodies, elems[i][3], last, unroll)
+        if last is None or nodes[last][0] != ca.OP_ADD:
+            continue
+        used |= red.nodes()
+        out.append(red)
+    return out
+
+
+def reduction_c(red: Reduction, acc: str, outer_real, expr) -> list[str]:
+    """C lines of the running sum ``red`` left in the local ``acc``: the sum's start, then the
+    loop (the trip count noted as :func:`loop_c` notes it)."""
+    start = "(-0.)" if red.start is None else outer_real(red.start)
+    lines = [] if start == acc else [f"  {acc}={start};"]
+    lines += _loop_head(red.trips)
+    names = [f"q{p}" for p in range(len(red.steps) - 1)]
+    for u in range(red.unroll):
+        def real(r, u=u):
+            kind = r[0]
+            if kind == "b":
+                return names[r[1]]
+            return acc if kind == "acc" else _operand(r, u, outer_real)
+
+        lines += ["    {", "      casadi_real " + ", ".join(names) + ";"]
+        for p, (op, refs) in enumerate(red.steps):
+            target = names[p] if p < len(names) else acc
+            lines.append(f"      {target}={expr(op, refs, real, None)};")
+            lines += [f"      {a}[{index(e0[u], st)}]={target};" for a, e0, st in red.exports.get(p, [])]
+        lines.append("    }")
+    lines.append("  }")
+    return lines

@@ -312,10 +312,13 @@ def _assert_within_bound(rows):
 def test_generated_tanhf_is_in_the_float_kernel(tree):
     text = (tree / "c" / "piezo_ctrl_f32.c").read_text()
     assert cgen_f32.TANHF_C in text  # the function measured below, verbatim
-    assert text.count(f"{cgen_f32.TANHF_NAME}(") == 13 + 1  # every tape tanh, plus the definition
+    # every tape tanh (13): the 3 jump points' flat, the sigmoid units' in the first loop
+    # (codegen/tape_loops.py reductions: 2 trips of 5), plus the definition
+    looped = text.split("/* loop bound: 2 trips")[1].split("\n  }\n")[0].count(f"{cgen_f32.TANHF_NAME}(")
+    assert looped == 5 and text.count(f"{cgen_f32.TANHF_NAME}(") == 1 + 3 + looped and 3 + 2 * looped == 13
     assert "tanhf(" not in text.replace(f"{cgen_f32.TANHF_NAME}(", "")
     f64 = (tree / "c" / "piezo_ctrl_f64.c").read_text()
-    assert f"{cgen_f32.TANHF_NAME}(" not in f64 and f64.count("=tanh(") == 13  # f64 keeps libm tanh
+    assert f"{cgen_f32.TANHF_NAME}(" not in f64 and f64.count("=tanh(") == 3 + looped  # f64 keeps libm tanh
 
 
 def test_generated_tanhf_special_values(tanh_exe, tmp_path):

@@ -1,9 +1,11 @@
 """codegen/tape_loops.py: the step's repeated statements (the W_hat update (41) with its
-compensated accumulation, per element) found on the tape and emitted as C loops of constant
+compensated accumulation, per element; the sigmoid units of (26)-(27) with F_2_hat's running
+sum over them) found on the tape and emitted as C loops of constant
 trip count, which compute the very same values as the flat statements, bit for bit; the
 trip counts are recorded in the C where the static cycle bound reads them."""
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import casadi as ca
@@ -44,10 +46,29 @@ def test_default_step_loops_are_the_W_hat_update():
     assert outs[1] == sorted([w + e for e in jumps] + [wr + e for e in jumps])
 
 
+def test_default_step_sum_loop_is_the_sigmoid_units():
+    """The sigmoid units of (26)-(27) and F_2_hat's running sum over them: one loop, two
+    iterations of n_sigmoid / 2 units, the sum started at -0 (the chain starts at the first
+    unit's term) and carried in one local, each unit's Theta written to the array the W_hat
+    loop of those units reads; the jump units (a different shape each power) stay flat."""
+    cfg = piezoctl.load_config()
+    text = g.render(cfg, ("float",))["c/piezo_ctrl_f32.c"].decode()
+    half = cfg["network"]["n_sigmoid"] // 2
+    m = re.search(r"\n  (r\d+)=\(-0\.f\);\n  /\* loop bound: 2 trips .*?\n  for\(i=0; i<2; i\+\+\) \{\n(.*?)\n  \}\n",
+                  text, flags=re.S)
+    acc, body = m.group(1), m.group(2)
+    assert body.count("piezo_ctrl_tanhf(") == half
+    assert sorted(re.findall(r"t0_0\[([^]]+)\]=", body)) == sorted([f"{half}*i"] + [f"{u}+{half}*i" for u in range(1, half)])
+    assert len(re.findall(rf"\n      {acc}=\({acc}\+q\d+\);", body)) == half
+    assert text.count("piezo_ctrl_tanhf(") == 1 + half + 3  # definition, the loop, a jump point each
+    cfg["network"]["n_sigmoid"] = 3  # fewer units than a loop is worth: flat
+    assert "=piezo_ctrl_tanhf(q" not in g.render(cfg, ("float",))["c/piezo_ctrl_f32.c"].decode()
+
+
 def test_recorded_trips_are_the_loops_of_the_C():
     text = g.render(piezoctl.load_config(), ("float",))["c/piezo_ctrl_f32.c"].decode()
-    assert tape_loops.recorded_trips(text) == [2, 3]
-    assert text.count("for(i=0;") == 2
+    assert tape_loops.recorded_trips(text) == [2, 2, 3]
+    assert text.count("for(i=0;") == 3
     with pytest.raises(ValueError, match="trips"):
         tape_loops.recorded_trips(text.replace("i<3; i++", "i<4; i++"))
     with pytest.raises(ValueError, match="without its loop"):
@@ -74,7 +95,8 @@ def test_looped_firmware_is_bit_identical(name, tmp_path):
     for loops in (True, False):
         dirs[loops] = tmp_path / str(loops)
         g.write_tree(dirs[loops], g.render(cfg, loops=loops))
-    assert "for(i=0;" in (dirs[True] / "c" / "piezo_ctrl_f32.c").read_text()
+    looped = (dirs[True] / "c" / "piezo_ctrl_f32.c").read_text()
+    assert looped.count("for(i=0;") == 3 and "=piezo_ctrl_tanhf(q" in looped  # the sum loop too
     assert "for(i=0;" not in (dirs[False] / "c" / "piezo_ctrl_f32.c").read_text()
     rng = np.random.default_rng(11)
     x0, p0 = M.x0("x_ctrl"), M.p_ctrl

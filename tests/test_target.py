@@ -470,12 +470,12 @@ def test_static_bound_covers_every_traced_controller_step(tmp_path, toolchain):
     assert len(traced) == target_report.N_COUNT_VECTORS
     # the kernel's loops (codegen/tape_loops.py), bounded by the trip counts the C records
     loops = target_report.kernel_loop_bounds(gen_c)
-    assert loops == {"piezo_ctrl_kernel_f32_f0": [2, 3]}
+    assert loops == {"piezo_ctrl_kernel_f32_f0": [2, 2, 3]}
     with pytest.raises(target_report.StaticBoundError, match="loop"):
         target_report.static_bounds(elf)
     headers = {}
     up, lo = target_report.static_bounds(elf, loop_bounds=loops, headers=headers)
-    assert sorted(headers.values()) == [2, 3]  # rotated loops: the header runs once per trip
+    assert sorted(headers.values()) == [2, 2, 3]  # rotated loops: the header runs once per trip
     target_report._check_loop_headers(traced, headers)  # and so often on every traced call
     with pytest.raises(target_report.StaticBoundError, match="executions traced"):
         target_report._check_loop_headers(traced, {h: n + 1 for h, n in headers.items()})

@@ -102,16 +102,16 @@
  *   paper eq.            symbolic/ function(s)                              C (piezo_ctrl_kernel_<sfx>; lines where the result is stored)
  *   (19)-(20)            tracking.tracking_errors                           e_p, r_p (internal)
  *   (22) corrected       tracking.regressor                                 Y (internal)
- *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:177; piezo_ctrl_f64.c:135
+ *   (44)                 controller.tau_pd                                  out->tau_pd; piezo_ctrl_f32.c:176; piezo_ctrl_f64.c:134
  *   (37)                 compensator.tau_pe_tilde                           tau_pe (internal)
  *   (26)-(27), Sec. 4    network.basis, network.F2_hat                      Theta, F2_hat (internal)
- *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:491; piezo_ctrl_f64.c:449
- *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:480; piezo_ctrl_f64.c:438
- *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:510; piezo_ctrl_f64.c:468
- *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:850-884; piezo_ctrl_f64.c:808-842
- *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:920; piezo_ctrl_f64.c:878
- *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:957; piezo_ctrl_f64.c:915
- *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:544-620; piezo_ctrl_f64.c:502-578
+ *   (39) as increment    closed_loop.controller_step, compensator.v_dot_before_network x[v], out->v; piezo_ctrl_f32.c:430; piezo_ctrl_f64.c:388
+ *   amplifier limits     projection.clip (closed_loop.controller_step)      x[v], out->saturated; piezo_ctrl_f32.c:419; piezo_ctrl_f64.c:377
+ *   (33)-(35)            observer.observer_rates                            x[y_hat], x[tau_hat]; piezo_ctrl_f32.c:449; piezo_ctrl_f64.c:407
+ *   (41) sign corrected  adaptive_laws.W_hat_rate                           x[W_hat]; piezo_ctrl_f32.c:789-823; piezo_ctrl_f64.c:747-781
+ *   (42) + projection    adaptive_laws.mu_hat_raw_rate, projection.proj_step x[mu_hat]; piezo_ctrl_f32.c:859; piezo_ctrl_f64.c:817
+ *   (43) + projection    adaptive_laws.K_a_hat_raw_rate, projection.proj_step x[K_a_hat]; piezo_ctrl_f32.c:896; piezo_ctrl_f64.c:854
+ *   (45) + projection    adaptive_laws.theta_p_hat_raw_rate, projection.proj_step x[theta_p_hat]; piezo_ctrl_f32.c:483-559; piezo_ctrl_f64.c:441-517
  *   (18), (1) exact ramp closed_loop.plant_step, hysteresis.duhem_ramp      piezo_plant_*.c
  */
 #ifndef PIEZO_CTRL_H
