@@ -124,6 +124,22 @@ def test_feedforward_off_is_the_loop_without_it(monkeypatch):
     assert np.all(on.col("kappa_ff") == 0) and np.all(on.col("kappa_ffd") == 0)
 
 
+@pytest.fixture(scope="module")
+def ff_lib(tmp_path_factory):
+    """The generated C (float, host) of paper-10khz with the feedforward off: (config, model,
+    lib, new instance)."""
+    import shutil
+    from piezoctl.cli import main
+    from piezoctl.codegen import host, loader
+    from piezoctl.config import dump_toml
+    if shutil.which(host.CC) is None:
+        pytest.skip(f"{host.CC} not on PATH")
+    cfg, d = _sampled(0.0, 0.0), tmp_path_factory.mktemp("ff")
+    (d / "c.toml").write_text(dump_toml(cfg), encoding="utf-8")
+    assert main(["generate", "--config", str(d / "c.toml"), "--out", str(d / "g"), "--precision", "float"]) == 0
+    return (cfg, piezoctl.build_model(cfg), *loader.open_host(d / "g", "float"))
+
+
 @pytest.mark.parametrize("key, value, code", [
     ("gains.gamma_ff", -1e-3, "PIEZO_CTRL_ERR_PARAM_GAIN"),
     ("gains.gamma_ffd", -1e-3, "PIEZO_CTRL_ERR_PARAM_GAIN"),
@@ -132,27 +148,16 @@ def test_feedforward_off_is_the_loop_without_it(monkeypatch):
     ("initial.kappa_ff", 11.0, "PIEZO_CTRL_ERR_PARAM_INIT"),
     ("initial.kappa_ffd", -1.5, "PIEZO_CTRL_ERR_PARAM_INIT"),
 ])
-def test_init_rejects_bad_feedforward_keys_as_the_config_does(key, value, code, tmp_path):
+def test_init_rejects_bad_feedforward_keys_as_the_config_does(key, value, code, ff_lib):
     """Each bad value: the config rejects it naming the key, and piezo_ctrl_init (generated C,
     float) returns the error of its group for the same parameter set; the good set passes."""
-    import shutil
-    from piezoctl.cli import main
-    from piezoctl.codegen import host, loader
-    from piezoctl.config import dump_toml
-    if shutil.which(host.CC) is None:
-        pytest.skip(f"{host.CC} not on PATH")
-    cfg = _sampled(0.0, 0.0)
+    cfg, M, lib, new = ff_lib
     bad = copy_config(cfg)
     sec, name = key.split(".")
     bad[sec][name] = value
     with pytest.raises(ConfigError) as err:
         validate(bad)
     assert key in str(err.value)
-    (tmp_path / "c.toml").write_text(dump_toml(cfg), encoding="utf-8")
-    assert main(["generate", "--config", str(tmp_path / "c.toml"), "--out", str(tmp_path / "g"),
-                 "--precision", "float"]) == 0
-    lib, new = loader.open_host(tmp_path / "g", "float")
-    M = piezoctl.build_model(cfg)
     S = new()
     assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == lib.status["PIEZO_CTRL_OK"]
     p, x0 = np.array(M.p_ctrl, dtype=float), M.x0("x_ctrl")
@@ -161,3 +166,22 @@ def test_init_rejects_bad_feedforward_keys_as_the_config_does(key, value, code, 
     else:
         p[M.layouts["p_ctrl"].index(name)] = value
     assert S.init(lib.params(p, x0)) == lib.status[code]
+
+
+def test_set_state_holds_the_feedforward_boxes(ff_lib):
+    """set_state accepts each feedforward gain on its bound and rejects it one float32 step
+    beyond (STATE_RANGE, the state unchanged): the init rows that bound it, applied to x."""
+    cfg, M, lib, new = ff_lib
+    S, st = new(), lib.status
+    assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == st["PIEZO_CTRL_OK"]
+    Lx, Lp, x0 = M.layouts["x_ctrl"], M.layouts["p_ctrl"], S.state()
+    for k in sf.FF_FIELDS:
+        for end, out in (("_min", -np.inf), ("_max", np.inf)):
+            b = np.float32(M.p_ctrl[Lp.index(k + end).start])
+            x = x0.copy()
+            x[Lx.index(k).start] = float(b)
+            assert S.set_state(x) == st["PIEZO_CTRL_OK"], (k, end)
+            assert S.set_state(x0) == st["PIEZO_CTRL_OK"]
+            x[Lx.index(k).start] = float(np.nextafter(b, np.float32(out)))
+            assert S.set_state(x) == st["PIEZO_CTRL_ERR_STATE_RANGE"], (k, end)
+            np.testing.assert_array_equal(S.state(), x0)
