@@ -77,6 +77,7 @@ SCHEMA: dict[str, dict[str, object]] = {
     "gains": {
         "lambda_p": F, "k_pd": F, "k_b": F, "eta": F, "gamma": F, "beta": F,
         "K_pr": F, "L1": F, "L2": F, "Gamma": F, "k_p1": F, "young_weight": F, "gamma_ff": F, "gamma_ffd": F,
+        "sigma_theta": F,
     },
     "controller": {"formulation": ("str", ("paper", "sampled")), "velocity_bandwidth": F},
     "observer": {"kind": ("str", ("paper", "plant-model")), "bandwidth": F},

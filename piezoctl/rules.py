@@ -155,6 +155,10 @@ RULES: dict[str, Rule] = {r.key: r for r in [
           why="gain of the sampled formulation's feedforward law (FF) on y_d'; 0 switches it off"),
     _gain("gamma_ffd", lo_open=False, unit="V s^2/µm^3",
           why="gain of the sampled formulation's feedforward law (FF) on y_d''; 0 switches it off"),
+    _gain("sigma_theta", lo_open=False, unit="1/s",
+          why="leakage rate of the sampled formulation's (45) toward theta_p_hat(0); 0 = (45) as printed; "
+              "the projection box bounds theta_p_hat at any rate, GAIN_MAX keeps sigma*Ts*theta finite "
+              "in float32; sigma*Ts <= 1 for a step that does not overshoot theta_p_hat(0)"),
     # controller: the paper's formulation or the sampled-data one (symbolic/sampled.py)
     Rule("controller.formulation", "str", choices=("paper", "sampled")),
     _f("controller.velocity_bandwidth", "(]", 0.0, GAIN_MAX, "rad/s",
@@ -314,7 +318,8 @@ def init_checks() -> list[InitCheck]:
     Generated from :data:`RULES` (the range of each key that has a ``field``) and
     :data:`CROSS` (the orderings between those keys), plus the members derived
     from several keys: ``mu_min = a_min/a_max`` in (0, 1), ``mu_max = 1`` in (0, 1]
-    with mu_min < mu_max, ``tau_p0`` (= initial.tau_hat) in its range, and for
+    with mu_min < mu_max, ``tau_p0`` (= initial.tau_hat) in its range, ``theta_p_0``
+    (= initial.theta_p_hat, the sampled formulation's) in its range and its box, and for
     the init struct ``mu_hat`` in [mu_min, mu_max]. ``V_2`` (the fixed first-layer
     weights) has only the finiteness check, which precedes every row. ``omega_v`` (the
     sampled formulation) and ``K_o`` (the plant-model observer) are members only in those
@@ -329,12 +334,15 @@ def init_checks() -> list[InitCheck]:
         InitCheck("init.v", "[]", "v_min", "v_max", "INIT", "initial.v")
     """
     field_of = {r.key: r.field for r in RULES.values() if r.field}
-    tau = RULES["initial.tau_hat"]
+    tau, th = RULES["initial.tau_hat"], RULES["initial.theta_p_hat"]
     rows = [InitCheck(r.field, r.interval, r.lo, r.hi, _group(r.key, r.field), r.key)
             for r in RULES.values() if r.field]
     rows += [InitCheck("mu_min", "()", 0.0, 1.0, "BOUNDS", "bounds.a_min"),
              InitCheck("mu_max", "(]", 0.0, 1.0, "BOUNDS", "bounds.a_max"),
-             InitCheck("tau_p0", tau.interval, tau.lo, tau.hi, "INIT", tau.key)]
+             InitCheck("tau_p0", tau.interval, tau.lo, tau.hi, "INIT", tau.key),
+             # theta_p_0 (= initial.theta_p_hat, the leakage's anchor of the sampled formulation)
+             InitCheck("theta_p_0", th.interval, th.lo, th.hi, "INIT", th.key),
+             InitCheck("theta_p_0", "[]", "theta_p_min", "theta_p_max", "INIT", th.key)]
     for c in CROSS:
         f = field_of.get(c.key)
         if f is None:

@@ -6,6 +6,8 @@ With S = tau_pd' + F_2_hat + r_p and tau_pe_tilde of (37):
     mu_hat'   = Proj(mu_hat,  eta*tau_pe*S)                            (42) re-derived
     K_a_hat'  = Proj(K_a_hat, gamma*mu_hat*tau_pe*S)                   (43) re-derived
     theta_p_hat' = Proj(theta_p_hat, beta*Y*r_p)                       (45)
+    theta_p_hat' = Proj(theta_p_hat, beta*Y*r_p
+                        - sigma_theta*(theta_p_hat - theta_p_hat(0)))  (45) sampled formulation, leakage
     kappa_ff'    = Proj(kappa_ff,  gamma_ff*y_d'*e_p)                  (FF) sampled formulation
     kappa_ffd'   = Proj(kappa_ffd, gamma_ffd*y_d''*e_p)                (FF) sampled formulation
 
@@ -70,6 +72,20 @@ def K_a_hat_raw_rate(tau_pe, S, mu_hat, gamma):
 def theta_p_hat_raw_rate(Y, r_p, beta):
     """Unprojected rate of (45)."""
     return beta * Y * r_p
+
+
+def theta_p_hat_leaky_rate(Y, r_p, beta, sigma_theta, theta_p_hat, theta_p_0):
+    """Unprojected rate of (45) with the sigma-modification (Ioannou & Kokotovic):
+    beta*Y*r_p - sigma_theta*(theta_p_hat - theta_p_0), theta_p_0 = theta_p_hat(0).
+
+    The scale of tau is not identifiable from v and y (plants (c, a, b) and (c/2, 2a, 2b)
+    give the same run), so (45) has no restoring term along that direction and theta_p_hat
+    drifts on it. The leakage adds -sigma_theta*theta_tilde^T(theta_p_hat - theta_p_0) to V',
+    <= -sigma_theta/2*|theta_tilde|^2 + sigma_theta/2*|theta_p - theta_p_0|^2: theta_tilde is
+    bounded without persistent excitation, at the price of a bias toward theta_p_0
+    (docs/equations.md, "The leakage of (45)"). sigma_theta = 0 is (45) as printed.
+    """
+    return beta * Y * r_p - sigma_theta * (theta_p_hat - theta_p_0)
 
 
 def feedforward_raw_rate(phi, e_p, gamma_ff):

@@ -226,7 +226,8 @@ def estimate_updates(C, X, E, s, Theta, S, adapt, d_y_hat, d_tau_hat, y_hat_set=
     accumulation; theta_p_hat (45), mu_hat (42), K_a_hat (43) by the projected step
     (proj_step_split). adapt = 0 freezes the compensator's adaptation on a saturated sample.
     A state with the band fields (adaptive_laws.MU_BAND_FIELDS: the sampled formulation)
-    drives (42) with tau_pe and S low-passed at lambda_p; the band filters run every sample.
+    drives (42) with tau_pe and S low-passed at lambda_p; the band filters run every sample,
+    and (45) with the leakage sigma_theta toward theta_p_0 = theta_p_hat(0).
     y_hat_set: y_hat set to this value instead (the plant-model observer, whose output
     estimate is the measurement). Returns the dict of new states, theta_p_hat_inc included.
     """
@@ -242,8 +243,12 @@ def estimate_updates(C, X, E, s, Theta, S, adapt, d_y_hat, d_tau_hat, y_hat_set=
         Xn["tau_pe_band"] = laws.band_stages(X["tau_pe_band"], s["tau_pe"], g)
         Xn["S_band"] = laws.band_stages(X["S_band"], S, g)
         tau_pe_mu, S_mu = Xn["tau_pe_band"][1], Xn["S_band"][1]
+    rho_theta = laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"])
+    if "tau_pe_band" in X:  # the sampled formulation: (45) with the leakage toward theta_p_hat(0)
+        rho_theta = laws.theta_p_hat_leaky_rate(s["Y"], s["r_p"], C["beta"], C["sigma_theta"],
+                                                E["theta_p_hat"], C["theta_p_0"])
     projected = (
-        ("theta_p_hat", laws.theta_p_hat_raw_rate(s["Y"], s["r_p"], C["beta"]), "theta_p_min", "theta_p_max"),
+        ("theta_p_hat", rho_theta, "theta_p_min", "theta_p_max"),
         ("mu_hat", adapt * laws.mu_hat_raw_rate(tau_pe_mu, S_mu, C["eta"]), "mu_min", "mu_max"),
         ("K_a_hat", adapt * laws.K_a_hat_raw_rate(s["tau_pe"], S, E["mu_hat"], C["gamma"]),
          "K_a_hat_min", "K_a_hat_max"))

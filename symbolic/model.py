@@ -37,6 +37,8 @@ def controller_param_layout(n_sigmoid, form="paper", observer_kind="paper"):
     if form == "sampled":
         for name in sampled.PARAM_FIELDS + sampled.FF_PARAM_FIELDS:
             L.add(name)
+        for name, n in sampled.LEAK_FIELDS:
+            L.add(name, n)
     if observer_kind == "plant-model":
         L.add("K_o")  # symbolic.plant_observer
     L.add("V_2", (network.N_INPUTS + 1) * n_sigmoid)
@@ -164,6 +166,7 @@ def _controller_params(cfg, V_2):
         vals.update(omega_v=cfg["controller"]["velocity_bandwidth"])
         vals.update({k: g[k] for k in ("gamma_ff", "gamma_ffd")})
         vals.update({f"{k}_{e}": bnd[f"{k}_{e}"] for k in sampled.FF_FIELDS for e in ("min", "max")})
+        vals.update(sigma_theta=g["sigma_theta"], theta_p_0=cfg["initial"]["theta_p_hat"])
     if cfg["observer"]["kind"] == "plant-model":
         vals.update(K_o=cfg["observer"]["bandwidth"])
     return vals

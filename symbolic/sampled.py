@@ -53,6 +53,9 @@ from .projection import box_step
 ESTIMATOR_FIELDS = (("y_est", 1), ("y_dot_est", 1))
 #: parameters added to p_ctrl
 PARAM_FIELDS = ("omega_v",)
+#: the leakage of (45) (adaptive_laws.theta_p_hat_leaky_rate): its rate and theta_p_hat(0),
+#: a member of p_ctrl as tau_p0 is (the step reads p_ctrl only; init checks it in the box)
+LEAK_FIELDS = (("sigma_theta", 1), ("theta_p_0", 3))
 #: the reference feedforward (FF): its gains on Delta y_d and Delta y_d' (firmware states), and
 #: the laws' gains and projection boxes in p_ctrl. Not split (hi + res): an increment
 #: Ts*gamma*phi*e_p is lost in float32 only below ulp(kappa)/2, a dead zone in |e_p| of

@@ -55,7 +55,8 @@ def test_tau_pe_gain_is_the_exact_mode(x):
 
 def test_paper_layouts_unchanged_and_sampled_adds_the_estimator():
     """The sampled firmware state adds the reference feedforward's gains after v (initial-state
-    fields), the velocity estimator and the band filters of (42) at the end."""
+    fields), the velocity estimator and the band filters of (42) at the end; its p_ctrl adds the
+    estimator's, the feedforward's and the leakage's parameters of (45)."""
     from piezoctl.symbolic.adaptive_laws import MU_BAND_FIELDS
     paper = piezoctl.build_model(load_config())
     samp = piezoctl.build_model(_sampled_cfg())
@@ -66,8 +67,9 @@ def test_paper_layouts_unchanged_and_sampled_adds_the_estimator():
     rest = fs[iv + len(ff):]
     assert rest[:len(fp) - iv] == fp[iv:] and rest[len(fp) - iv:] == list(sf.ESTIMATOR_FIELDS + MU_BAND_FIELDS)
     pp, ps = [f for f, _ in paper.layouts["p_ctrl"].fields], [f for f, _ in samp.layouts["p_ctrl"].fields]
-    assert [f for f in ps if f not in pp] == list(sf.PARAM_FIELDS + sf.FF_PARAM_FIELDS)
-    assert "omega_v" not in pp
+    assert [f for f in ps if f not in pp] == list(sf.PARAM_FIELDS + sf.FF_PARAM_FIELDS) + [f for f, _ in sf.LEAK_FIELDS]
+    assert "omega_v" not in pp and "sigma_theta" not in pp
+    assert [(f, n) for f, n in samp.layouts["p_ctrl"].fields if f in dict(sf.LEAK_FIELDS)] == list(sf.LEAK_FIELDS)
 
 
 @pytest.mark.parametrize("form", ["paper", "sampled"])
