@@ -43,7 +43,10 @@ def test_actuator_tracks_to_its_goal_over_the_last_period(rate):
     """The sampled loop with its pinned sensor (noise_y 0.05 um, quant_y 40 um/2^16), y' from
     the formulation's estimator, over periods[-1] (every sample): RMS e_p <= 0.5 % and max
     |e_p| <= 2 % of the 15 um amplitude (the reference feedforward (FF) adapted from 0), the
-    command within the amplifier, and both feedforward gains inside their boxes."""
+    command within the amplifier, and both feedforward gains inside their boxes. The hysteresis
+    estimate over the observer's window (4, 5] s, in the plant's unit of tau: RMS(tau_pr -
+    tau_hat) <= 5 % of RMS tau_pr and the scaled gain in [0.95, 1.05], the leakage of (45)
+    holding theta_p_hat_3 at its start (gains.sigma_theta > 0)."""
     from piezoctl.sim import metrics, simulate
     cfg = piezoctl.load_config(str(CONFIG).replace("10khz", rate))
     assert cfg["gains"]["gamma_ff"] > 0 and cfg["initial"]["kappa_ff"] == 0 == cfg["initial"]["kappa_ffd"]
@@ -55,3 +58,6 @@ def test_actuator_tracks_to_its_goal_over_the_last_period(rate):
     assert m["max_abs_v"] <= cfg["target"]["v_max"]
     for k in ("kappa_ff", "kappa_ffd"):
         assert m["adaptive"][k]["within"], (k, m["adaptive"][k])
+    assert cfg["gains"]["sigma_theta"] > 0 and m["observer_samples"] > 0
+    assert m["rms_e2"] <= 0.05 * m["rms_tau_pr"], (m["rms_e2"], m["rms_tau_pr"])
+    assert 0.95 <= m["tau_hat_scaled_gain"] <= 1.05, m["tau_hat_scaled_gain"]
