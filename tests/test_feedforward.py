@@ -10,10 +10,12 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import piezoctl
-from piezoctl.config import ConfigError, copy_config, load_config, validate
+from piezoctl.config import copy_config, load_config, validate
 from piezoctl.symbolic import sampled as sf
 from piezoctl.symbolic.projection import box_step, proj_step
 from piezoctl.verify import invariants as inv
+
+from _init_support import config_rejects_and_good_set_inits
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -152,14 +154,8 @@ def test_init_rejects_bad_feedforward_keys_as_the_config_does(key, value, code, 
     """Each bad value: the config rejects it naming the key, and piezo_ctrl_init (generated C,
     float) returns the error of its group for the same parameter set; the good set passes."""
     cfg, M, lib, new = ff_lib
-    bad = copy_config(cfg)
+    S = config_rejects_and_good_set_inits(cfg, M, lib, new, key, value)
     sec, name = key.split(".")
-    bad[sec][name] = value
-    with pytest.raises(ConfigError) as err:
-        validate(bad)
-    assert key in str(err.value)
-    S = new()
-    assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == lib.status["PIEZO_CTRL_OK"]
     p, x0 = np.array(M.p_ctrl, dtype=float), M.x0("x_ctrl")
     if sec == "initial":
         x0[M.layouts["x_ctrl"].index(name)] = value

@@ -11,9 +11,11 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import piezoctl
-from piezoctl.config import ConfigError, copy_config, load_config, validate
+from piezoctl.config import copy_config, load_config, validate
 from piezoctl.symbolic import adaptive_laws as laws
 from piezoctl.verify import invariants as inv
+
+from _init_support import config_rejects_and_good_set_inits
 
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
@@ -135,14 +137,7 @@ def test_init_rejects_bad_leakage_parameters_as_the_config_does(key, value, fiel
         value = [float(lo[0]), float(lo[1]), float(lo[2]) * (1 - 1e-3)]
     elif value == "above":
         value = [float(hi[0]) * (1 + 1e-3), float(hi[1]), float(hi[2])]
-    bad = copy_config(cfg)
-    sec, name = key.split(".")
-    bad[sec][name] = value
-    with pytest.raises(ConfigError) as err:
-        validate(bad)
-    assert key in str(err.value)
-    S = new()
-    assert S.init(lib.params(M.p_ctrl, M.x0("x_ctrl"))) == lib.status["PIEZO_CTRL_OK"]
+    S = config_rejects_and_good_set_inits(cfg, M, lib, new, key, value)
     p = _params(M, **{field: np.asarray(value, dtype=float)})
     assert S.init(lib.params(p, M.x0("x_ctrl"))) == lib.status[code]
 
