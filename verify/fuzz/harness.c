@@ -200,12 +200,16 @@ static int fz_params_valid(const real *q)
 }
 
 struct box {
-    int x, res, n, lo, hi; /* state offset, residual offset, length, params lo/hi */
+    int x, res, n, lo, hi; /* state offset, residual offset (-1: none), length, params lo/hi */
 };
 static const struct box boxes[] = {
     {PIEZO_CTRL_X_theta_p_hat, PIEZO_CTRL_X_theta_p_hat_res, 3, PIX(theta_p_min), PIX(theta_p_max)},
     {PIEZO_CTRL_X_mu_hat, PIEZO_CTRL_X_mu_hat_res, 1, PIX(mu_min), PIX(mu_max)},
     {PIEZO_CTRL_X_K_a_hat, PIEZO_CTRL_X_K_a_hat_res, 1, PIX(K_a_hat_min), PIX(K_a_hat_max)},
+#ifdef PIEZO_CTRL_X_kappa_ff /* the sampled formulation's reference feedforward gains (not split) */
+    {PIEZO_CTRL_X_kappa_ff, -1, 1, PIX(kappa_ff_min), PIX(kappa_ff_max)},
+    {PIEZO_CTRL_X_kappa_ffd, -1, 1, PIX(kappa_ffd_min), PIX(kappa_ffd_max)},
+#endif
 };
 
 static int in_boxes(const real *x, const real *q)
@@ -215,7 +219,7 @@ static int in_boxes(const real *x, const real *q)
     for (b = 0; b < sizeof boxes / sizeof boxes[0]; ++b)
         for (i = 0; i < boxes[b].n; ++i) {
             real lo = q[boxes[b].lo + i], hi = q[boxes[b].hi + i];
-            real h = x[boxes[b].x + i], e = h + x[boxes[b].res + i];
+            real h = x[boxes[b].x + i], e = boxes[b].res < 0 ? h : h + x[boxes[b].res + i];
             if (!(h >= lo && h <= hi && e >= lo && e <= hi)) return 0;
         }
     return 1;
