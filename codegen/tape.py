@@ -256,8 +256,8 @@ def precompute_c(f: ca.Function, name: str, calls: dict | None = None) -> tuple[
 
     body = _body(nodes, [(0, i, k) for i, k in enumerate(hoisted)], calls or {}, False, inp,
                  lambda i, j: f"c[{j}]")
-    doc = (f"/* The step's parameter-only values (codegen/tape.py hoisted_nodes): the same tape\n"
-           f" * statements, computed once per parameter set (init) instead of every step. */\n")
+    doc = ("/* The step's parameter-only values (codegen/tape.py hoisted_nodes): the same tape\n"
+           " * statements, computed once per parameter set (init) instead of every step. */\n")
     return (doc + f"CASADI_SYMBOL_EXPORT void {name}(const casadi_real* p, casadi_real* c) {{\n"
             + body + "\n}", len(hoisted))
 

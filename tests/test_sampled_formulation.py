@@ -1,7 +1,6 @@
 """The sampled-data formulation (symbolic/sampled.py) and the margins of verify/sampled.py."""
 import math
 
-import casadi as ca
 import numpy as np
 import pytest
 

@@ -182,7 +182,7 @@ class SampledLoop:
         point x frozen set (all 33 by default; *sets*: labels to keep); L(z) = -C (zI - A)^-1 B."""
         pc = self.p_ctrl(Ts)
         pts = [p for p in self.points(cfg, Ts, n_points) if sets is None or p[1] in sets]
-        zs, zbs, us, refs = [], [], [], []
+        zs, zbs, refs = [], [], []
         for t, label, z, ref in pts:
             if reversal:
                 z = self.reversed_state(z, ref, Ts)
